@@ -1,0 +1,591 @@
+"""Reference NumPy implementation of the seed paper's algorithm, as the paper states it.
+
+This is the *baseline* the jaxcoh benchmark compares against: Posada & Garcia's
+Lagrangian hard-sphere model with Kosinski-Hoffmann cohesion, written the way the
+paper's MATLAB code would be: a plain time loop, and inside it an all-pairs
+``for i: for j > i`` loop that handles every collision sequentially in index order.
+Nothing that the paper does pairwise is vectorised; per-particle free flight uses NumPy
+array arithmetic.
+
+Per time step (seed Sec. 3; equation numbers S1..S13 are the seed's):
+
+1. **Free flight, BBO equation (S1), explicit central difference.**  Gravity,
+   buoyancy and Stokes drag with f(Re) = 1 (PHYSICS.md Sec. 2.1)::
+
+       dv/dt = (1 - rho_f/rho_p) g + (u - v)/tau_p,   tau_p = rho_p D^2 / (18 mu)
+
+   in leapfrog (central-difference) form, velocities living at half steps::
+
+       v^{k+1/2} = v^{k-1/2} + dt a(v^{k-1/2}),   x^{k+1} = x^k + dt v^{k+1/2}
+
+   The drag is evaluated at the lagged velocity, so the scheme is explicit and, as
+   PHYSICS.md Sec. 2.2 warns, unstable for dt > 2 tau_p.  This is deliberate: it is
+   the paper's integrator.
+2. **Walls** (seed Sec. 2.2): a centre closer to a wall than its radius is clamped
+   back to ``wall + r`` and, if it moves into the wall, receives the hard-sphere wall
+   impulse (PHYSICS.md Sec. 3, limit m2 -> inf) with restitution and Coulomb
+   friction; no cohesion at walls.
+3. **Particle pairs** (seed Sec. 2.2-2.4): for i in index order, for j > i: overlap
+   test ``|x_j - x_i| < r_i + r_j`` at the end of the step.  An overlapping pair that
+   is approaching (v_n > 0) collides: the Kosinski-Hoffmann cohesive impulse J_c
+   (consistent form, PHYSICS.md Sec. 4.2) is computed; if ``J_c >= e m* v_n`` (K&H
+   criterion, Sec. 4.1) the pair merges into one agglomerate (Sec. 6), otherwise the
+   hard-sphere impulse with restitution, friction (sticking or sliding, spin
+   included, Sec. 3 / 4.1) and cohesion is applied.  Velocities are updated at once,
+   so later pairs in the same step see them.
+
+Conventions are those of PHYSICS.md Sec. 1: n points from particle 1 (= i) to
+particle 2 (= j), G = v1 - v2, v_n = n.G > 0 on approach, J is the impulse on
+particle 1.  In 2-D the particles are still spheres (mass (4/3) pi rho r^3,
+I = (2/5) m r^2) moving in a plane, and the spin is a scalar (the z component).
+
+Choices the paper leaves open (documented, not hidden):
+
+* An overlapping pair that is already separating (v_n <= 0) is skipped: applying the
+  impulse to it would pull the particles together.  Overlaps are not resolved by
+  moving positions (the paper gives no rule); a merged agglomerate overlapping a wall
+  is clamped the next step.
+* ``n_collisions`` counts every particle-particle collision handled, merges included;
+  ``n_merges`` counts the subset that agglomerated.  Wall impacts are counted
+  separately (``n_wall_collisions``).
+* With ``hamaker = 0`` there is no cohesion and never a merge (the criterion is
+  ``J_c > 0 and J_c >= e m* v_n``).
+* J_c uses v_n clamped to >= ``V_MIN`` (1e-9 m/s), see PHYSICS.md Sec. 4.2.
+
+Run ``python -m benchmarks.reference_seed`` (from the repository root) for a tiny demo.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+
+#: Hertz contact-time constant, t_c = HERTZ_TC (m*^2 / (R* E*^2 v))^(1/5), PHYSICS.md
+#: 4.2: 2 int_0^1 dx / sqrt(1 - x^(5/2)) (15/16)^(2/5) = 2.868266.  PHYSICS.md rounds
+#: it to 2.868; its worked example 10.10 (J_c = 1.41284e-16 N s) uses the full value.
+HERTZ_TC = 2.868266
+#: Floor on the approach speed inside J_c (J_c ~ v_n^(-1/5) diverges at 0).
+V_MIN = 1e-9
+
+__all__ = [
+    "simulate_seed",
+    "time_per_step",
+    "cohesive_impulse",
+    "pair_collision",
+    "wall_collision",
+    "merge_pair",
+    "jittered_lattice",
+]
+
+
+# --------------------------------------------------------------------------------------
+# small geometry helpers (2-D: spin is a scalar z component)
+# --------------------------------------------------------------------------------------
+
+
+def _spin_cross(w, n):
+    """omega x n for a spin vector (3-D) or scalar z spin (2-D)."""
+    if n.shape[0] == 2:
+        return np.array([-w * n[1], w * n[0]])
+    return np.cross(w, n)
+
+
+def _cross(a, b):
+    """a x b; in 2-D the scalar z component."""
+    if a.shape[0] == 2:
+        return a[0] * b[1] - a[1] * b[0]
+    return np.cross(a, b)
+
+
+def _sphere_mass(radius, density):
+    return density * (4.0 / 3.0) * math.pi * radius**3
+
+
+# --------------------------------------------------------------------------------------
+# collision laws (one pair at a time)
+# --------------------------------------------------------------------------------------
+
+
+def cohesive_impulse(v_n, m_eff, r_eff, e_eff, hamaker, contact_distance):
+    """Kosinski-Hoffmann cohesive impulse, consistent form (PHYSICS.md Sec. 4.2).
+
+    J_c = F_vdW t_c with F_vdW = A R*/(6 D_c^2) and
+    t_c = 2.868 (m*^2/(R* E*^2 v_n))^(1/5); written with separate fractional powers so
+    that nothing underflows for micron particles.
+
+    Args:
+      v_n: approach speed (m/s), clamped to >= V_MIN.
+      m_eff: reduced mass m* (kg).
+      r_eff: reduced radius R* (m).
+      e_eff: effective modulus E* (Pa), Hertz convention.
+      hamaker: Hamaker constant A (J).
+      contact_distance: D_c (m).
+
+    Returns:
+      J_c in N s (magnitude; attractive).
+    """
+    if hamaker == 0.0:
+        return 0.0
+    v = max(v_n, V_MIN)
+    f_vdw = hamaker * r_eff / (6.0 * contact_distance**2)
+    t_c = HERTZ_TC * m_eff**0.4 * r_eff**-0.2 * e_eff**-0.4 * v**-0.2
+    return f_vdw * t_c
+
+
+def _friction_impulse(g_c, n, v_n, m_eff, load, f, e):
+    """Tangential impulse on particle 1 (sticking or sliding), PHYSICS.md Sec. 3 / 4.1.
+
+    ``load`` is the Coulomb load P = (1+e) m* v_n + J_c.
+    """
+    g_ct = g_c - np.dot(n, g_c) * n
+    g_ct_norm = math.sqrt(np.dot(g_ct, g_ct))
+    if g_ct_norm == 0.0:
+        return np.zeros_like(n), False
+    t = g_ct / g_ct_norm
+    stick_impulse = (2.0 / 7.0) * m_eff * g_ct_norm
+    if stick_impulse <= f * load:
+        return -stick_impulse * t, True
+    return -f * load * t, False
+
+
+def wall_collision(v, w, r, m, n, e, f):
+    """Hard-sphere impulse of a sphere on a wall (PHYSICS.md Sec. 3, m2 -> inf).
+
+    Args:
+      v: velocity (d,), w: spin ((3,) or scalar in 2-D), r: radius, m: mass,
+      n: unit vector from the centre towards the wall, e: restitution, f: friction.
+
+    Returns:
+      (v_new, w_new, sticking) -- no cohesion at walls (seed).
+    """
+    v_n = float(np.dot(n, v))
+    g_c = v + r * _spin_cross(w, n)
+    j = -(1.0 + e) * m * v_n * n
+    j_t, stick = _friction_impulse(g_c, n, v_n, m, (1.0 + e) * m * v_n, f, e)
+    j = j + j_t
+    inertia = 0.4 * m * r * r
+    return v + j / m, w + (r / inertia) * _cross(n, j), stick
+
+
+def pair_collision(v1, v2, w1, w2, r1, r2, m1, m2, n, e, f, j_c):
+    """Hard-sphere impulse with restitution, friction and cohesion (PHYSICS.md 3, 4.1).
+
+    J = (J_c - (1+e) m* v_n) n + J_t, J on particle 1, -J on particle 2; the Coulomb
+    bound uses the load P = (1+e) m* v_n + J_c (the seed's S4-S7 convention).
+
+    Returns:
+      (v1, v2, w1, w2, sticking)
+    """
+    m_eff = m1 * m2 / (m1 + m2)
+    g = v1 - v2
+    v_n = float(np.dot(n, g))
+    g_c = g + r1 * _spin_cross(w1, n) + r2 * _spin_cross(w2, n)
+    load = (1.0 + e) * m_eff * v_n + j_c
+    j_t, stick = _friction_impulse(g_c, n, v_n, m_eff, load, f, e)
+    j = (j_c - (1.0 + e) * m_eff * v_n) * n + j_t
+    i1 = 0.4 * m1 * r1 * r1
+    i2 = 0.4 * m2 * r2 * r2
+    nxj = _cross(n, j)
+    return (
+        v1 + j / m1,
+        v2 - j / m2,
+        w1 + (r1 / i1) * nxj,
+        w2 + (r2 / i2) * nxj,
+        stick,
+    )
+
+
+def merge_pair(x1, x2, v1, v2, w1, w2, r1, r2, m1, m2):
+    """Merge two particles into a compact agglomerate (PHYSICS.md Sec. 6, seed S13).
+
+    Mass sum, momentum conserved, centre of mass, volume-conserving diameter, angular
+    momentum about the new centre conserved.
+
+    Returns:
+      (x, v, w, r, m)
+    """
+    m = m1 + m2
+    x = (m1 * x1 + m2 * x2) / m
+    v = (m1 * v1 + m2 * v2) / m
+    r = (r1**3 + r2**3) ** (1.0 / 3.0)
+    ang = (
+        0.4 * m1 * r1 * r1 * w1
+        + 0.4 * m2 * r2 * r2 * w2
+        + m1 * _cross(x1 - x, v1 - v)
+        + m2 * _cross(x2 - x, v2 - v)
+    )
+    w = ang / (0.4 * m * r * r)
+    return x, v, w, r, m
+
+
+# --------------------------------------------------------------------------------------
+# the simulation
+# --------------------------------------------------------------------------------------
+
+
+def _box_bounds(box, dim):
+    b = np.asarray(box, dtype=float)
+    if b.shape == (dim,):
+        return np.zeros(dim), b
+    if b.shape == (2, dim):
+        return b[0].copy(), b[1].copy()
+    raise ValueError(f"box must have shape ({dim},) or (2, {dim}), got {b.shape}")
+
+
+def simulate_seed(
+    position,
+    velocity,
+    radius,
+    density,
+    *,
+    box,
+    dt,
+    n_steps,
+    e=0.9,
+    f=0.3,
+    hamaker=1.5e-19,
+    contact_distance=0.4e-9,
+    youngs_modulus=230e9,
+    poisson=0.27,
+    fluid_viscosity=1.81e-5,
+    fluid_density=1.2,
+    gravity=None,
+    fluid_velocity=None,
+    spin=None,
+    record_every=None,
+):
+    """Run the paper's algorithm (all pairs, sequential, overlap detection) for n_steps.
+
+    Args:
+      position: (N, d) initial centres (m), d = 2 or 3.
+      velocity: (N, d) initial velocities (m/s).
+      radius: (N,) radii (m).
+      density: particle density (kg/m^3), scalar or (N,).
+      box: wall positions: (d,) lengths (box [0, L]^d) or (2, d) lower/upper corners
+      (m).
+      dt: time step (s).
+      n_steps: number of steps.
+      e: restitution coefficient (particle-particle and wall).
+      f: Coulomb friction coefficient.
+      hamaker: Hamaker constant A (J); 0 switches cohesion (and merging) off.
+      contact_distance: D_c (m).
+      youngs_modulus: E (Pa); E* = E / (2 (1 - nu^2)) for identical material.
+      poisson: Poisson ratio nu.
+      fluid_viscosity: mu (Pa s).
+      fluid_density: rho_f (kg/m^3), enters as buoyancy (1 - rho_f/rho_p) g.
+      gravity: (d,) gravity vector (m/s^2); default (0, -9.81[, 0]) (y up).
+      fluid_velocity: (d,) uniform air velocity (m/s); default 0.
+      spin: optional initial angular velocity, (N, 3) in 3-D or (N,) in 2-D (rad/s).
+      record_every: if given, also return positions every that many steps.
+
+    Returns:
+      dict with ``position`` (N, d), ``velocity`` (N, d), ``alive`` (N,) bool,
+      ``radius`` (N,), ``n_collisions`` (int, particle-particle, merges included),
+      ``n_merges`` (int), plus ``spin``, ``mass``, ``n_primary``, ``n_wall_collisions``,
+      ``time`` and, with ``record_every``, ``trajectory`` (n_frames, N, d).  Dead
+      (absorbed) slots keep their last values with ``alive`` False; absorbed particle j
+      goes into the lower-index particle i.
+    """
+    x = np.array(position, dtype=float)
+    v = np.array(velocity, dtype=float)
+    n_part, dim = x.shape
+    if dim not in (2, 3):
+        raise ValueError(f"dimension must be 2 or 3, got {dim}")
+    r = np.array(radius, dtype=float).reshape(n_part)
+    rho = np.broadcast_to(np.asarray(density, dtype=float), (n_part,)).copy()
+    m = _sphere_mass(r, rho)
+    if spin is None:
+        w = np.zeros((n_part, 3)) if dim == 3 else np.zeros(n_part)
+    else:
+        w = np.array(spin, dtype=float).copy()
+    g = np.zeros(dim) if gravity is None else np.asarray(gravity, dtype=float)
+    if gravity is None:
+        g[1] = -9.81
+    u = (
+        np.zeros(dim)
+        if fluid_velocity is None
+        else np.asarray(fluid_velocity, dtype=float)
+    )
+    lo, hi = _box_bounds(box, dim)
+    e_star = youngs_modulus / (2.0 * (1.0 - poisson**2))
+    alive = np.ones(n_part, dtype=bool)
+    n_primary = np.ones(n_part, dtype=int)
+    n_coll = n_merge = n_wall = 0
+    frames = []
+
+    for step in range(n_steps):
+        # 1. free flight: BBO (gravity + buoyancy + Stokes drag), explicit central
+        # difference
+        tau = rho * (2.0 * r) ** 2 / (18.0 * fluid_viscosity)
+        acc = (1.0 - fluid_density / rho)[:, None] * g + (u - v) / tau[:, None]
+        acc[~alive] = 0.0
+        v = v + dt * acc
+        x = x + dt * v * alive[:, None]
+
+        # 2. walls: clamp the position onto the wall, hard-sphere wall impulse, no
+        # cohesion
+        for i in range(n_part):
+            if not alive[i]:
+                continue
+            for k in range(dim):
+                for side, wall in ((-1.0, lo[k]), (1.0, hi[k])):
+                    if (side < 0 and x[i, k] - r[i] < wall) or (
+                        side > 0 and x[i, k] + r[i] > wall
+                    ):
+                        x[i, k] = wall - side * r[i]
+                        n = np.zeros(dim)
+                        n[k] = side  # from the centre towards the wall
+                        if np.dot(n, v[i]) > 0.0:
+                            v[i], w[i], _ = wall_collision(
+                                v[i], w[i], r[i], m[i], n, e, f
+                            )
+                            n_wall += 1
+
+        # 3. particle pairs: every particle against every other, in index order
+        for i in range(n_part):
+            if not alive[i]:
+                continue
+            for j in range(i + 1, n_part):
+                if not alive[j]:
+                    continue
+                dx = x[j] - x[i]
+                dist2 = float(np.dot(dx, dx))
+                contact = r[i] + r[j]
+                if dist2 >= contact * contact or dist2 == 0.0:
+                    continue
+                n = dx / math.sqrt(dist2)
+                v_n = float(np.dot(n, v[i] - v[j]))
+                if v_n <= 0.0:
+                    continue  # overlapping but already separating
+                n_coll += 1
+                m_eff = m[i] * m[j] / (m[i] + m[j])
+                r_eff = r[i] * r[j] / (r[i] + r[j])
+                j_c = cohesive_impulse(
+                    v_n, m_eff, r_eff, e_star, hamaker, contact_distance
+                )
+                if j_c > 0.0 and j_c >= e * m_eff * v_n:
+                    x[i], v[i], w[i], r[i], m[i] = merge_pair(
+                        x[i], x[j], v[i], v[j], w[i], w[j], r[i], r[j], m[i], m[j]
+                    )
+                    rho[i] = m[i] / ((4.0 / 3.0) * math.pi * r[i] ** 3)
+                    n_primary[i] += n_primary[j]
+                    n_primary[j] = 0
+                    alive[j] = False
+                    m[j] = 0.0
+                    n_merge += 1
+                else:
+                    v[i], v[j], w[i], w[j], _ = pair_collision(
+                        v[i], v[j], w[i], w[j], r[i], r[j], m[i], m[j], n, e, f, j_c
+                    )
+
+        if record_every and (step + 1) % record_every == 0:
+            frames.append(x.copy())
+
+    out = {
+        "position": x,
+        "velocity": v,
+        "alive": alive,
+        "radius": r,
+        "n_collisions": n_coll,
+        "n_merges": n_merge,
+        "spin": w,
+        "mass": m,
+        "n_primary": n_primary,
+        "n_wall_collisions": n_wall,
+        "time": n_steps * dt,
+    }
+    if record_every:
+        out["trajectory"] = np.array(frames)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# benchmark helpers
+# --------------------------------------------------------------------------------------
+
+
+def jittered_lattice(n, dim, diameter, volume_fraction, rng):
+    """N non-overlapping spheres in a cube (square) at the given volume (area) fraction.
+
+    Centres on a simple-cubic (square) lattice whose spacing gives the volume fraction,
+    each displaced by a random amount small enough that no two spheres can overlap.
+
+    Returns:
+      (positions (n, d), box length L)
+    """
+    vol = (math.pi / 6.0) * diameter**3 if dim == 3 else (math.pi / 4.0) * diameter**2
+    box = (n * vol / volume_fraction) ** (1.0 / dim)
+    per_side = math.ceil(n ** (1.0 / dim) - 1e-9)
+    a = box / per_side
+    if a <= diameter:
+        raise ValueError("volume fraction too high for a jittered lattice")
+    idx = np.array(np.unravel_index(np.arange(n), (per_side,) * dim)).T
+    jitter = rng.uniform(-0.5, 0.5, size=(n, dim)) * (a - diameter) * 0.999
+    return (idx + 0.5) * a + jitter, box
+
+
+def time_per_step(
+    N,
+    *,
+    dim=3,
+    n_steps=2,
+    diameter=1e-6,
+    density=4230.0,
+    volume_fraction=0.05,
+    speed=0.05,
+    dt=None,
+    seed=0,
+    **kwargs,
+):
+    """Wall-clock seconds per step of ``simulate_seed`` for N particles.
+
+    Random non-overlapping start (jittered lattice at ``volume_fraction``) with Gaussian
+    velocities of rms ``speed`` per component, TiO2 defaults.  ``dt`` defaults to 0.2
+    tau_p (stable for the explicit drag update).  Extra keyword arguments go to
+    ``simulate_seed``.
+
+    Returns:
+      float, seconds per step (mean over ``n_steps``).
+    """
+    rng = np.random.default_rng(seed)
+    pos, box = jittered_lattice(N, dim, diameter, volume_fraction, rng)
+    vel = rng.normal(0.0, speed, size=(N, dim))
+    rad = np.full(N, 0.5 * diameter)
+    if dt is None:
+        dt = (
+            0.2
+            * density
+            * diameter**2
+            / (18.0 * kwargs.get("fluid_viscosity", 1.81e-5))
+        )
+    t0 = time.perf_counter()
+    simulate_seed(
+        pos, vel, rad, density, box=np.full(dim, box), dt=dt, n_steps=n_steps, **kwargs
+    )
+    return (time.perf_counter() - t0) / n_steps
+
+
+# --------------------------------------------------------------------------------------
+# demo
+# --------------------------------------------------------------------------------------
+
+
+def _demo():
+    np.set_printoptions(precision=5, suppress=False)
+    d = 1e-6
+    rho = 4230.0
+    m = _sphere_mass(d / 2, rho)
+    e_star = 230e9 / (2.0 * (1.0 - 0.27**2))
+    j_c = cohesive_impulse(0.1, m / 2, d / 4, e_star, 1.5e-19, 0.4e-9)
+    print(
+        "PHYSICS.md 10.10 check: m =",
+        f"{m:.5e}",
+        "J_c(0.1 m/s) =",
+        f"{j_c:.5e}",
+        "(expected 2.21482e-15, 1.41284e-16)",
+    )
+    vw, ww, stick = wall_collision(
+        np.array([1.0, -2.0, 0.0]),
+        np.zeros(3),
+        0.5,
+        1.0,
+        np.array([0.0, -1.0, 0.0]),
+        0.9,
+        0.3,
+    )
+    print(
+        "PHYSICS.md 10.8 wall check: v+ =",
+        vw,
+        "w+ =",
+        ww,
+        "stick =",
+        stick,
+        "(expected (5/7, 1.8, 0), (0, 0, -10/7), True)",
+    )
+
+    # two 1 um TiO2 particles head-on at 0.05 m/s each (v_n = 0.1 m/s) -> they merge
+    tau = rho * d**2 / (18 * 1.81e-5)
+    dt = 0.1 * tau
+    box = np.full(3, 20e-6)
+    pos = np.array([[9.0e-6, 10e-6, 10e-6], [11.0e-6, 10e-6, 10e-6]])
+    vel = np.array([[0.05, 0.0, 0.0], [-0.05, 0.0, 0.0]])
+    out = simulate_seed(
+        pos,
+        vel,
+        np.full(2, d / 2),
+        rho,
+        box=box,
+        dt=dt,
+        n_steps=200,
+        gravity=np.zeros(3),
+    )
+    print("\nhead-on 1 um pair, v_n = 0.1 m/s (below v_crit = 0.134 m/s):")
+    print(
+        "  n_collisions",
+        out["n_collisions"],
+        "n_merges",
+        out["n_merges"],
+        "alive",
+        out["alive"],
+        "radius",
+        out["radius"],
+    )
+
+    # the same at 1 m/s approach: rebound
+    vel = np.array([[0.5, 0.0, 0.0], [-0.5, 0.0, 0.0]])
+    out = simulate_seed(
+        pos,
+        vel,
+        np.full(2, d / 2),
+        rho,
+        box=box,
+        dt=0.01 * tau,
+        n_steps=10,
+        gravity=np.zeros(3),
+        fluid_viscosity=1e-30,
+    )
+    print(
+        "head-on pair, v_n = 1 m/s, no drag: n_collisions",
+        out["n_collisions"],
+        "n_merges",
+        out["n_merges"],
+        "v_x",
+        out["velocity"][:, 0],
+    )
+
+    # seed Hypothesis-3-like 2-D box: 10 particles of 2 cm, Stokes drag, cohesion
+    rng = np.random.default_rng(1)
+    pos2, _ = jittered_lattice(10, 2, 0.04, 0.05, rng)
+    pos2 = pos2 * (2.0 / pos2.max()) * 0.9
+    vel2 = rng.normal(0.0, 0.5, size=(10, 2))
+    out = simulate_seed(
+        pos2,
+        vel2,
+        np.full(10, 0.01),
+        1.6 * 1.2,
+        box=[2.0, 2.0],
+        dt=1e-3,
+        n_steps=2000,
+        fluid_velocity=[0.002, 0.0],
+        contact_distance=0.02e-9,
+    )
+    print("\n2-D box, 10 x 2 cm particles, 2 s:")
+    print(
+        "  n_collisions",
+        out["n_collisions"],
+        "n_merges",
+        out["n_merges"],
+        "walls",
+        out["n_wall_collisions"],
+        "alive",
+        int(out["alive"].sum()),
+    )
+
+    for n in (50, 100, 200):
+        print(f"time_per_step(N={n}, 3-D): {time_per_step(n, n_steps=2):.4f} s")
+
+
+if __name__ == "__main__":
+    _demo()
