@@ -1,0 +1,142 @@
+"""Neighbour lists: the only module that touches jax-md.
+
+``allocate`` lives on the host (outside ``jit``): it sizes the cutoff and buffers.
+``Neighbors.update`` (called by the step) lives inside ``jit``; it rebuilds the jax-md
+list whenever a particle moved more than half the skin. Overflow never passes
+silently: it is a status bit of the step (``Status.NEIGHBOR_OVERFLOW``), and the host
+driver reallocates and repeats the chunk.
+
+The list is jax-md's ``OrderedSparse`` format (each pair once, ``idx`` of shape
+``(2, max_pairs)``, padding entries equal to ``capacity``) over free space (the box has
+walls, no periodic images).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax_md import partition, space
+
+from jaxcoh.config import Config
+from jaxcoh.state import ParticleState
+
+
+@dataclasses.dataclass(frozen=True)
+class Neighbors:
+    """A jax-md neighbour list plus the static cutoff it was built for.
+
+    Attributes:
+      nl: the jax-md ``NeighborList`` (OrderedSparse).
+      cutoff: the pair cutoff (m) the list guarantees between rebuilds (static).
+      skin: the extra shell (m) beyond the cutoff; rebuild after a move of skin/2.
+      all_pairs: True when the cutoff spans the whole box (every pair is listed).
+    """
+
+    nl: partition.NeighborList
+    cutoff: float
+    skin: float
+    all_pairs: bool
+
+    @property
+    def idx(self) -> jax.Array:
+        return self.nl.idx
+
+    @property
+    def did_overflow(self) -> jax.Array:
+        return self.nl.did_buffer_overflow
+
+    def update(self, position: jax.Array) -> Neighbors:
+        """Inside jit: refresh for new positions (rebuilds when needed)."""
+        return dataclasses.replace(self, nl=self.nl.update(position))
+
+
+jax.tree_util.register_dataclass(
+    Neighbors, data_fields=["nl"], meta_fields=["cutoff", "skin", "all_pairs"]
+)
+
+
+def required_cutoff(config: Config, state: ParticleState, gravity=9.81) -> float:
+    """A cutoff that covers 2 r_max (after one merge) plus two steps of travel (host)."""
+    alive = np.asarray(state.alive)
+    r = np.asarray(state.radius)[alive]
+    v = np.asarray(state.velocity)[alive]
+    r_max = float(r.max()) if r.size else 1.0
+    v_max = float(np.linalg.norm(v, axis=-1).max()) if v.size else 0.0
+    reach = 2.0 * (v_max * config.dt + 0.5 * abs(gravity) * config.dt**2)
+    return 2.0 * r_max * 2.0 ** (1.0 / 3.0) + 2.0 * reach
+
+
+def allocate(
+    config: Config,
+    state: ParticleState,
+    cutoff: float | None = None,
+    skin: float | None = None,
+    capacity_multiplier: float | None = None,
+    extra_capacity: int | None = None,
+) -> Neighbors:
+    """Host side: build a neighbour list for ``state`` (not jittable).
+
+    Args:
+      config: static settings (box, capacity, cutoff/skin defaults).
+      state: the particles.
+      cutoff: pair cutoff (m); default ``config.cutoff`` or :func:`required_cutoff`.
+      skin: rebuild shell (m); default ``config.skin`` or 0.5 cutoff.
+      capacity_multiplier: head-room of the pair buffer.
+      extra_capacity: fixed extra pair slots beyond jax-md's estimate; default
+        ``config.capacity`` (so a list allocated with no pairs yet is not empty).
+    """
+    if extra_capacity is None:
+        extra_capacity = config.capacity
+    box = np.asarray(config.box, dtype=np.float64)
+    cutoff = float(cutoff or config.cutoff or required_cutoff(config, state))
+    skin = float(skin or config.skin or 0.5 * cutoff)
+    diag = float(np.linalg.norm(box))
+    all_pairs = cutoff + skin >= diag
+    if all_pairs:
+        cutoff = diag * 1.001
+        skin = 0.0
+    use_cells = (not all_pairs) and bool(np.all(box / (cutoff + skin) >= 3.0))
+    mult = capacity_multiplier or config.neighbor_capacity_multiplier
+    displacement, _ = space.free()
+    box_arg = jnp.asarray(box, dtype=state.position.dtype)
+    fn = partition.neighbor_list(
+        displacement,
+        box_arg,
+        cutoff,
+        dr_threshold=skin,
+        capacity_multiplier=mult,
+        disable_cell_list=not use_cells,
+        format=partition.OrderedSparse,
+    )
+    nl = fn.allocate(state.position, extra_capacity=extra_capacity)
+    return Neighbors(nl=nl, cutoff=cutoff, skin=skin, all_pairs=all_pairs)
+
+
+def grow(config: Config, state: ParticleState, nbrs: Neighbors,
+         need_cutoff: float | None = None) -> Neighbors:
+    """Host side: a larger list after overflow (more pairs, or a larger cutoff)."""
+    if need_cutoff is not None and need_cutoff > nbrs.cutoff:
+        return allocate(config, state, cutoff=1.5 * need_cutoff)
+    extra = max(int(0.5 * nbrs.idx.shape[1]), 64, config.capacity)
+    return allocate(config, state, cutoff=nbrs.cutoff, skin=nbrs.skin or None,
+                    extra_capacity=extra)
+
+
+def brute_force_pairs(position, radius_reach: float) -> set[tuple[int, int]]:
+    """Reference: every pair (i < j) closer than ``radius_reach`` (numpy, for tests)."""
+    x = np.asarray(position)
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    i, j = np.nonzero(np.triu(d < radius_reach, k=1))
+    return set(zip(i.tolist(), j.tolist(), strict=True))
+
+
+def listed_pairs(nbrs: Neighbors) -> set[tuple[int, int]]:
+    """The pairs (i < j) a neighbour list holds (host, for tests)."""
+    idx = np.asarray(nbrs.idx)
+    n = int(nbrs.nl.reference_position.shape[0])
+    ok = (idx[0] < n) & (idx[1] < n)
+    a, b = idx[0][ok], idx[1][ok]
+    return {(int(min(p, q)), int(max(p, q))) for p, q in zip(a, b, strict=True)}

@@ -1,0 +1,292 @@
+"""Time loops: ``rollout`` (one differentiable ``lax.scan``) and ``run`` (host driver).
+
+``rollout`` is pure: jit it, vmap it, differentiate through it. Each step is wrapped
+in ``jax.checkpoint`` (and, when recording, each recorded chunk too), so reverse-mode
+memory grows with ``n_steps / record_every + record_every`` rather than ``n_steps``.
+
+``run`` is the only impure place: it runs chunks of steps, checks ``info.status`` on
+the host after each chunk, grows the neighbour list and repeats the chunk from its
+saved start on overflow, and raises a typed error with a readable message otherwise.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time as _time
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from jaxcoh import neighbors as nb
+from jaxcoh.config import Config
+from jaxcoh.errors import NeighborListOverflow, SimulationError, Status, describe_status
+from jaxcoh.params import Params
+from jaxcoh.state import ParticleState
+from jaxcoh.step import StepInfo, make_step
+
+
+def zero_info(config: Config, dtype=None) -> StepInfo:
+    """An empty :class:`StepInfo` to accumulate into."""
+    dtype = dtype or jnp.result_type(float)
+    i32 = jnp.zeros((), jnp.int32)
+    return StepInfo(
+        status=i32, pair_collisions=i32, wall_collisions=i32, merges=i32,
+        merges_soft=jnp.zeros((), dtype), wall_impulse=jnp.zeros((config.dim,), dtype),
+        cohesive_impulse=jnp.zeros((config.capacity,), dtype), overlaps=i32,
+        max_overlap=jnp.zeros((), dtype), candidates=i32,
+    )
+
+
+def accumulate(total: StepInfo, info: StepInfo) -> StepInfo:
+    """Totals over steps: counters summed, status OR-ed, maxima kept."""
+    return StepInfo(
+        status=total.status | info.status,
+        pair_collisions=total.pair_collisions + info.pair_collisions,
+        wall_collisions=total.wall_collisions + info.wall_collisions,
+        merges=total.merges + info.merges,
+        merges_soft=total.merges_soft + info.merges_soft,
+        wall_impulse=total.wall_impulse + info.wall_impulse,
+        cohesive_impulse=total.cohesive_impulse + info.cohesive_impulse,
+        overlaps=total.overlaps + info.overlaps,
+        max_overlap=jnp.maximum(total.max_overlap, info.max_overlap),
+        candidates=jnp.maximum(total.candidates, info.candidates),
+    )
+
+
+def default_observe(state: ParticleState, total: StepInfo):
+    """What ``run`` records per frame."""
+    return dict(
+        time=state.time,
+        position=state.position,
+        velocity=state.velocity,
+        radius=state.radius,
+        alive=state.alive,
+        n_primary=state.n_primary,
+        collisions=total.pair_collisions,
+        wall_collisions=total.wall_collisions,
+        merges=total.merges,
+        cohesive_impulse=total.cohesive_impulse,
+    )
+
+
+def rollout(
+    step: Callable,
+    params: Params,
+    state: ParticleState,
+    nbrs: nb.Neighbors,
+    n_steps: int,
+    record_every: int = 0,
+    observe: Callable | None = None,
+    checkpoint: bool = True,
+):
+    """Advance ``n_steps`` steps as one fixed-length ``lax.scan`` (pure, differentiable).
+
+    Args:
+      step: from :func:`jaxcoh.make_step`.
+      params, state, nbrs: the inputs of the first step.
+      n_steps: number of steps (static).
+      record_every: record ``observe(state, totals)`` every that many steps (static;
+        must divide ``n_steps``); 0 records nothing.
+      observe: what to record; default :func:`default_observe`.
+      checkpoint: rematerialise steps in the backward pass (memory ~ sqrt(n_steps)).
+
+    Returns:
+      ``(state, nbrs, totals, records)``: the final state and list, the accumulated
+      :class:`StepInfo` (status OR-ed over steps) and the stacked records (or None).
+    """
+    observe = observe or default_observe
+    total0 = StepInfo(
+        **{f.name: jnp.zeros_like(getattr(_info_template(step, params, state, nbrs),
+                                          f.name))
+           for f in dataclasses.fields(StepInfo)}
+    )
+
+    def one(carry, _):
+        s, n, tot = carry
+        s, n, info = step(params, s, n)
+        return (s, n, accumulate(tot, info)), None
+
+    one_fn = jax.checkpoint(one) if checkpoint else one
+
+    if not record_every:
+        (state, nbrs, total), _ = jax.lax.scan(one_fn, (state, nbrs, total0), None,
+                                               length=n_steps)
+        return state, nbrs, total, None
+    if n_steps % record_every:
+        raise ValueError(f"record_every={record_every} must divide n_steps={n_steps}")
+
+    def chunk(carry, _):
+        carry, _ = jax.lax.scan(one_fn, carry, None, length=record_every)
+        return carry, observe(carry[0], carry[2])
+
+    chunk_fn = jax.checkpoint(chunk) if checkpoint else chunk
+    (state, nbrs, total), records = jax.lax.scan(
+        chunk_fn, (state, nbrs, total0), None, length=n_steps // record_every)
+    return state, nbrs, total, records
+
+
+def _info_template(step, params, state, nbrs) -> StepInfo:
+    return jax.eval_shape(step, params, state, nbrs)[2]
+
+
+@dataclasses.dataclass
+class RunResult:
+    """What :func:`run` returns (host numpy arrays).
+
+    Attributes:
+      state: final :class:`ParticleState`.
+      nbrs: final neighbour list (reusable for a continued run).
+      frames: dict of stacked records (``time``, ``position``, ``velocity``,
+        ``radius``, ``alive``, ``n_primary``, cumulative ``collisions``,
+        ``wall_collisions``, ``merges``, per-frame ``cohesive_impulse``...).
+      totals: accumulated :class:`StepInfo` over the run.
+      steps: steps run. wall_time: seconds. reallocations: neighbour-list regrowths.
+    """
+
+    state: ParticleState
+    nbrs: nb.Neighbors
+    frames: dict
+    totals: StepInfo
+    steps: int
+    wall_time: float
+    reallocations: int = 0
+
+
+class Runner:
+    """Compiled chunk runner for one config (re-used across runs and params)."""
+
+    def __init__(self, config: Config, chunk_steps: int = 100, record_every: int = 10,
+                 observe: Callable | None = None):
+        if record_every and chunk_steps % record_every:
+            raise ValueError(
+                f"chunk_steps={chunk_steps} must be a multiple of record_every="
+                f"{record_every}")
+        self.config = config
+        self.chunk_steps = chunk_steps
+        self.record_every = record_every
+        self.step = make_step(config)
+        self.observe = observe or default_observe
+        self._chunk = jax.jit(
+            lambda p, s, n: rollout(self.step, p, s, n, chunk_steps, record_every,
+                                    self.observe, checkpoint=False))
+
+    def chunk(self, params, state, nbrs):
+        return self._chunk(params, state, nbrs)
+
+
+_CUMULATIVE = ("collisions", "wall_collisions", "merges", "cohesive_impulse")
+_ERROR_BITS = Status.NONFINITE | Status.OUTSIDE_BOX
+
+
+def run(
+    config: Config,
+    params: Params,
+    state: ParticleState,
+    n_steps: int,
+    nbrs: nb.Neighbors | None = None,
+    chunk_steps: int = 100,
+    record_every: int = 10,
+    progress: Callable[[dict], None] | None = None,
+    runner: Runner | None = None,
+    max_reallocations: int = 8,
+    validate: bool = True,
+) -> RunResult:
+    """Host driver: run ``n_steps`` in chunks, recover from overflow, raise on errors.
+
+    Args:
+      config, params, state: the simulation.
+      n_steps: steps to run (rounded up to a whole number of chunks).
+      nbrs: a neighbour list; allocated when None.
+      chunk_steps: steps per compiled chunk (the unit of overflow recovery).
+      record_every: record a frame every that many steps (divides chunk_steps).
+      progress: called after each chunk with a dict (steps, time, rate, eta).
+      runner: a :class:`Runner` to reuse compiled chunks.
+      max_reallocations: give up growing the neighbour list after this many tries.
+      validate: check ``params`` on the host first.
+
+    Raises:
+      NeighborListOverflow: the list could not be grown enough.
+      SimulationError: non-finite values or particles outside the box.
+    """
+    if validate:
+        params.validate()
+    if n_steps < 0:
+        raise ValueError(f"n_steps={n_steps} must be >= 0")
+    runner = runner or Runner(config, chunk_steps, record_every)
+    if nbrs is None:
+        nbrs = nb.allocate(config, state)
+    n_chunks = -(-n_steps // runner.chunk_steps)
+    frames: list[dict] = []
+    total = None
+    reallocs = 0
+    start = _time.perf_counter()
+    k = 0
+    while k < n_chunks:
+        new_state, new_nbrs, tot, rec = runner.chunk(params, state, nbrs)
+        status = Status(int(tot.status))
+        if status & (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL |
+                     Status.PAIR_OVERFLOW):
+            reallocs += 1
+            if reallocs > max_reallocations:
+                raise NeighborListOverflow(
+                    f"neighbour list still overflowing after {max_reallocations} "
+                    f"reallocations at step {k * runner.chunk_steps} "
+                    f"({describe_status(status)}); raise Config.pair_capacity, "
+                    "Config.cutoff or lower Config.dt")
+            if status & Status.PAIR_OVERFLOW:
+                new_cap = max(2 * config.pairs, int(tot.candidates) * 2)
+                config = config.replace(pair_capacity=new_cap)
+                runner = Runner(config, runner.chunk_steps, runner.record_every,
+                                runner.observe)
+            need = None
+            if status & Status.CUTOFF_TOO_SMALL:
+                need = nb.required_cutoff(config, state) * 1.5
+            nbrs = nb.grow(config, state, nbrs, need_cutoff=need)
+            continue  # repeat the chunk from its saved start
+        if status & _ERROR_BITS:
+            _raise_state_error(status, new_state, k * runner.chunk_steps)
+        state, nbrs = new_state, new_nbrs
+        total = tot if total is None else accumulate(total, tot)
+        if rec is not None:
+            rec = jax.tree.map(np.asarray, rec)
+            if frames:
+                off = frames[-1]
+                for key in _CUMULATIVE:
+                    if key in rec:
+                        rec[key] = rec[key] + off["_base_" + key]
+            base = {"_base_" + key: rec[key][-1] for key in _CUMULATIVE if key in rec}
+            rec.update(base)
+            frames.append(rec)
+        k += 1
+        if progress is not None:
+            elapsed = _time.perf_counter() - start
+            done = k * runner.chunk_steps
+            rate = done / max(elapsed, 1e-12)
+            progress(dict(steps=done, total_steps=n_chunks * runner.chunk_steps,
+                          time=float(state.time), rate=rate,
+                          eta=(n_chunks * runner.chunk_steps - done) / rate))
+    out = {}
+    if frames:
+        keys = [key for key in frames[0] if not key.startswith("_base_")]
+        out = {key: np.concatenate([f[key] for f in frames]) for key in keys}
+    return RunResult(state=state, nbrs=nbrs, frames=out, totals=total,
+                     steps=n_chunks * runner.chunk_steps,
+                     wall_time=_time.perf_counter() - start, reallocations=reallocs)
+
+
+def _raise_state_error(status: Status, state: ParticleState, step: int):
+    pos = np.asarray(state.position)
+    vel = np.asarray(state.velocity)
+    alive = np.asarray(state.alive)
+    if status & Status.NONFINITE:
+        bad = alive & ~(np.isfinite(pos).all(-1) & np.isfinite(vel).all(-1))
+        i = int(np.argmax(bad)) if bad.any() else -1
+        raise SimulationError(
+            f"non-finite position or velocity in the chunk starting at step {step} "
+            f"(first bad slot {i}); check Params and lower Config.dt",
+            status=int(status), step=step)
+    raise SimulationError(
+        f"a particle left the box in the chunk starting at step {step}; lower "
+        "Config.dt or raise Config.n_rounds", status=int(status), step=step)

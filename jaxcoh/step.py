@@ -1,0 +1,497 @@
+"""The pure state-update step: ``step(params, state, nbrs) -> (state, nbrs, info)``.
+
+One step of length dt (PHYSICS.md 7, 9; DESIGN.md "The step"):
+
+1. fluid coefficients at the step start (exact linear-drag flight, :mod:`jaxcoh.fluid`);
+2. one pass over the neighbour list keeps the pairs that can touch within the step;
+3. ``n_rounds`` collision rounds: every particle's earliest event (a wall or a pair)
+   is found by time of impact (TOI) on its in-step path; an event is accepted when it
+   is the earliest for each body in it, the impulse uses the normal and velocities at
+   impact, and the body flies on from there. Sticking pairs merge (masked slots);
+4. ``wall_rounds`` more wall-only rounds, then the exact flight to the step end;
+5. residual overlaps (a dense pile, missed contacts) are removed by a mass-weighted,
+   momentum-free projection; ``info`` reports how many there were.
+
+Nothing is checked by raising inside the step: ``info.status`` carries the bits of
+:class:`jaxcoh.errors.Status` and the host driver turns them into errors.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxcoh import agglomerate, contact, fluid
+from jaxcoh.config import Config
+from jaxcoh.errors import Status
+from jaxcoh.neighbors import Neighbors
+from jaxcoh.params import Params
+from jaxcoh.state import ParticleState
+
+INF = jnp.inf
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class StepInfo:
+    """What one step did (all arrays; sums over steps are meaningful).
+
+    Attributes:
+      status: OR of :class:`jaxcoh.errors.Status` bits (int32).
+      pair_collisions: particle-particle collision events (merges included).
+      wall_collisions: particle-wall events (resting contacts included).
+      merges: agglomeration events.
+      merges_soft: sum of the relaxed stick probability over pair events
+        (differentiable surrogate of ``merges``).
+      wall_impulse: total impulse the walls gave the particles (N s), (dim,).
+      cohesive_impulse: J_c received by each slot this step (N s), (capacity,).
+      overlaps: pairs or walls still overlapping at the step end (before projection).
+      max_overlap: the largest of those overlaps relative to r_i + r_j (or r).
+      candidates: pairs that could touch within the step.
+    """
+
+    status: jax.Array
+    pair_collisions: jax.Array
+    wall_collisions: jax.Array
+    merges: jax.Array
+    merges_soft: jax.Array
+    wall_impulse: jax.Array
+    cohesive_impulse: jax.Array
+    overlaps: jax.Array
+    max_overlap: jax.Array
+    candidates: jax.Array
+
+
+def first_root(g0, g1, g2, smax):
+    """Earliest s in [0, smax] where the gap g0 + g1 s + g2 s^2 / 2 reaches 0.
+
+    Returns inf when there is none. A touching or overlapping body (g0 <= 0) has its
+    event at s = 0 if it approaches (g1 < 0) or is pressed on at rest (g1 <= 0,
+    g2 < 0). The root 2 g0 / (sqrt(g1^2 - 2 g2 g0) - g1) is the stable form of the
+    smaller positive root for both g1 < 0 and g2 < 0.
+    """
+    touching = g0 <= 0
+    now = (g1 < 0) | ((g1 <= 0) & (g2 < 0))
+    disc = g1 * g1 - 2.0 * g2 * g0
+    pos = disc > 0
+    sq = jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0)
+    den = sq - g1
+    valid = (disc >= 0) & (den > 0)
+    s = 2.0 * g0 / jnp.where(valid, den, 1.0)
+    late = jnp.where(valid & (s <= smax), s, INF)
+    return jnp.where(touching, jnp.where(now, 0.0, INF), late)
+
+
+def _scatter_min(n, index, values, fill=INF):
+    return jnp.full((n,), fill, values.dtype).at[index].min(values)
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class _Carry:
+    """In-step state of every slot: its path since its last event at time tp."""
+
+    x: jax.Array  # position at tp
+    v: jax.Array  # velocity at tp
+    w: jax.Array  # spin
+    tp: jax.Array  # time of the last event, in [0, dt]
+    lam: jax.Array  # drag rate (1/s)
+    acc: jax.Array  # constant acceleration of the flight (m/s^2)
+    radius: jax.Array
+    mass: jax.Array
+    alive: jax.Array
+    n_primary: jax.Array
+    pair_collisions: jax.Array
+    wall_collisions: jax.Array
+    merges: jax.Array
+    merges_soft: jax.Array
+    wall_impulse: jax.Array
+    cohesive: jax.Array
+
+    def replace(self, **kw):
+        return dataclasses.replace(self, **kw)
+
+
+def make_step(config: Config):
+    """Build the pure step for ``config`` (jit it, vmap it, differentiate through it).
+
+    Returns:
+      ``step(params, state, nbrs) -> (state, nbrs, info)``.
+    """
+    dim = config.dim
+    dt = config.dt
+    box = jnp.asarray(config.box)
+    n_slots = config.capacity
+    n_pairs = config.pairs
+
+    def path(c: _Carry, alpha, t):
+        """Position and exact velocity of every slot at absolute in-step time t."""
+        s = jnp.maximum(t - c.tp, 0.0)
+        pos = c.x + c.v * s[:, None] + 0.5 * alpha * (s * s)[:, None]
+        phi1, _ = fluid.flight_factors(c.lam, s)
+        vel = c.v * jnp.exp(-c.lam * s)[:, None] + c.acc * phi1[:, None]
+        return pos, vel
+
+    def curvature(c: _Carry):
+        return fluid.path_curvature(c.v, c.lam, c.acc, dt - c.tp)
+
+    # ------------------------------------------------------------------ walls
+    def wall_events(c: _Carry, alpha):
+        """Earliest wall TOI per slot: (time, axis*2+side, s) ; side 0 = lower wall."""
+        r = c.radius[:, None]
+        smax = (dt - c.tp)[:, None]
+        lo = first_root(c.x - r, c.v, alpha, smax)
+        hi = first_root(box - r - c.x, -c.v, -alpha, smax)
+        s_all = jnp.stack([lo, hi], axis=-1).reshape(n_slots, 2 * dim)
+        s_all = jnp.where(c.alive[:, None], s_all, INF)
+        which = jnp.argmin(s_all, axis=-1)
+        s = jnp.take_along_axis(s_all, which[:, None], axis=-1)[:, 0]
+        return c.tp + s, which
+
+    def apply_walls(params: Params, c: _Carry, alpha, t_wall, which, accept):
+        axis = which // 2
+        side = which % 2  # 0: lower wall (normal -e_k), 1: upper (+e_k)
+        normal = jax.nn.one_hot(axis, dim, dtype=c.x.dtype) * jnp.where(
+            side == 1, 1.0, -1.0)[:, None]
+        t = jnp.where(accept, t_wall, c.tp)
+        pos, vel = path(c, alpha, t)
+        v_n = jnp.maximum(_dot(normal, vel), 0.0)
+        press = jnp.maximum(_dot(normal, c.acc), 0.0)
+        resting = v_n <= config.rest_factor * press * dt
+        e = jnp.where(resting, 0.0, params.restitution)
+        g_c = vel + c.radius[:, None] * contact.cross_wn(c.w, normal)
+        j = contact.impulse(normal, g_c, v_n, c.mass, e, params.friction,
+                            jnp.zeros_like(v_n))
+        j = jnp.where(accept[:, None], j, 0.0)
+        a = accept[:, None]
+        new_v = vel + j / c.mass[:, None]
+        new_w = c.w + (c.radius / contact.inertia(c.mass, c.radius))[:, None] * \
+            contact.cross_nj(normal, j)
+        # A resting contact carries the acceleration that presses the body on.
+        acc_n = _dot(normal, c.acc)
+        carry_acc = (resting & accept & (acc_n > 0))[:, None]
+        new_acc = jnp.where(carry_acc, c.acc - acc_n[:, None] * normal, c.acc)
+        return c.replace(
+            x=jnp.where(a, pos, c.x),
+            v=jnp.where(a, new_v, c.v),
+            w=jnp.where(a, new_w, c.w),
+            tp=jnp.where(accept, t, c.tp),
+            acc=new_acc,
+            wall_collisions=c.wall_collisions + jnp.sum(accept, dtype=jnp.int32),
+            wall_impulse=c.wall_impulse + jnp.sum(j, axis=0),
+        )
+
+    # ------------------------------------------------------------------ pairs
+    def pair_events(c: _Carry, alpha, pi, pj, pvalid):
+        """TOI of every candidate pair (absolute in-step time, inf if none)."""
+        t0 = jnp.maximum(c.tp[pi], c.tp[pj])
+        si = t0 - c.tp[pi]
+        sj = t0 - c.tp[pj]
+        xi = c.x[pi] + c.v[pi] * si[:, None] + 0.5 * alpha[pi] * (si * si)[:, None]
+        xj = c.x[pj] + c.v[pj] * sj[:, None] + 0.5 * alpha[pj] * (sj * sj)[:, None]
+        d0 = xj - xi
+        d1 = (c.v[pj] + alpha[pj] * sj[:, None]) - (c.v[pi] + alpha[pi] * si[:, None])
+        d2 = alpha[pj] - alpha[pi]
+        reach = c.radius[pi] + c.radius[pj]
+        dist = contact.safe_norm(d0)
+        safe_dist = jnp.where(dist > 0, dist, 1.0)
+        n0 = d0 / safe_dist[:, None]
+        g1 = _dot(n0, d1)
+        g2 = _dot(n0, d2) + (_dot(d1, d1) - g1 * g1) / safe_dist
+        smax = dt - t0
+        s = first_root(dist - reach, g1, g2, smax)
+        # Newton on |d(s)|^2 = R^2 (exact for the parabolic paths).
+        for _ in range(2):
+            fin = jnp.isfinite(s) & (s > 0)
+            ss = jnp.where(fin, s, 0.0)
+            d = d0 + d1 * ss[:, None] + 0.5 * d2 * (ss * ss)[:, None]
+            dd = d1 + d2 * ss[:, None]
+            f = _dot(d, d) - reach * reach
+            fp = 2.0 * _dot(d, dd)
+            step_ok = fin & (fp < 0)
+            s_new = ss - f / jnp.where(step_ok, fp, -1.0)
+            good = step_ok & (s_new >= 0) & (s_new <= smax)
+            s = jnp.where(good, s_new, s)
+        ok = pvalid & c.alive[pi] & c.alive[pj]
+        return jnp.where(ok, t0 + s, INF)
+
+    def apply_pairs(params: Params, c: _Carry, alpha, pi, pj, t_pair, accept, t_abs):
+        t = jnp.where(accept, t_pair, jnp.maximum(c.tp[pi], c.tp[pj]))
+        # Positions and velocities of both bodies at impact.
+        def at(idx):
+            s = t - c.tp[idx]
+            pos = c.x[idx] + c.v[idx] * s[:, None] + 0.5 * alpha[idx] * (s * s)[:, None]
+            phi1, _ = fluid.flight_factors(c.lam[idx], s)
+            vel = c.v[idx] * jnp.exp(-c.lam[idx] * s)[:, None] + c.acc[idx] * phi1[:,
+                                                                                 None]
+            return pos, vel
+
+        xi, vi = at(pi)
+        xj, vj = at(pj)
+        mi, mj = c.mass[pi], c.mass[pj]
+        ri, rj = c.radius[pi], c.radius[pj]
+        wi, wj = c.w[pi], c.w[pj]
+        d = xj - xi
+        dist = contact.safe_norm(d)
+        n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
+        g = vi - vj
+        v_n = jnp.maximum(_dot(n, g), 0.0)
+        press = jnp.maximum(_dot(n, c.acc[pi] - c.acc[pj]), 0.0)
+        resting = v_n <= config.rest_factor * press * dt
+        e = jnp.where(resting, 0.0, params.restitution)
+        m_eff = contact.reduced(mi, mj)
+        j_c = contact.cohesive_impulse(config, params, mi, mj, ri, rj, v_n)
+        margin = contact.stick_margin(config, params, mi, mj, ri, rj, v_n)
+        if config.criterion == "zhou_li":
+            stick = margin > 0
+        else:
+            stick = margin >= 0
+        soft = contact.relaxed_stick(params, margin)
+        merge = accept & stick & config.merge & (config.criterion != "none")
+        # Without a merge the cohesive impulse can at most stop the separation.
+        j_c_applied = jnp.minimum(j_c, e * m_eff * v_n)
+        g_c = g + ri[:, None] * contact.cross_wn(wi, n) + rj[:, None] * \
+            contact.cross_wn(wj, n)
+        j = contact.impulse(n, g_c, v_n, m_eff, e, params.friction, j_c_applied,
+                            net_load=config.friction_load == "net")
+        vi_new = vi + j / mi[:, None]
+        vj_new = vj - j / mj[:, None]
+        nxj = contact.cross_nj(n, j)
+        wi_new = wi + (ri / contact.inertia(mi, ri))[:, None] * nxj
+        wj_new = wj + (rj / contact.inertia(mj, rj))[:, None] * nxj
+        # Resting contact: the pair carries the relative acceleration pressing it on.
+        ai, aj = c.acc[pi], c.acc[pj]
+        ain, ajn = _dot(n, ai), _dot(n, aj)
+        shared = (mi * ain + mj * ajn) / (mi + mj)
+        carry = (resting & (ain > ajn))[:, None]
+        ai_new = jnp.where(carry, ai + (shared - ain)[:, None] * n, ai)
+        aj_new = jnp.where(carry, aj + (shared - ajn)[:, None] * n, aj)
+        lam_i, lam_j = c.lam[pi], c.lam[pj]
+        # Merges: pair -> one slot at the centre of mass (PHYSICS.md 6).
+        mg = agglomerate.merge_pair(config, params, xi, vi, wi, mi, ri, xj, vj, wj, mj,
+                                    rj)
+        lam_m, acc_m = fluid.coefficients(config, params, mg.position, mg.velocity,
+                                          mg.radius, mg.mass, t_abs + t)
+        mm = merge[:, None]
+        vi_new = jnp.where(mm, mg.velocity, vi_new)
+        wi_new = jnp.where(mm, mg.spin, wi_new)
+        xi_new = jnp.where(mm, mg.position, xi)
+        ai_new = jnp.where(mm, acc_m, ai_new)
+        lam_i_new = jnp.where(merge, lam_m, lam_i)
+        ri_new = jnp.where(merge, mg.radius, ri)
+        mi_new = jnp.where(merge, mg.mass, mi)
+
+        acc = accept[:, None]
+
+        def upd(arr, i_new, i_old, j_new, j_old):
+            mask = acc if arr.ndim == 2 else accept
+            di = jnp.where(mask, i_new - i_old, 0.0)
+            dj = jnp.where(mask, j_new - j_old, 0.0)
+            return arr.at[pi].add(di).at[pj].add(dj)
+
+        x = upd(c.x, xi_new, c.x[pi], xj, c.x[pj])
+        v = upd(c.v, vi_new, c.v[pi], jnp.where(mm, 0.0, vj_new), c.v[pj])
+        w = upd(c.w, wi_new, c.w[pi], jnp.where(mm, 0.0, wj_new), c.w[pj])
+        acc_arr = upd(c.acc, ai_new, ai, jnp.where(mm, 0.0, aj_new), aj)
+        lam = upd(c.lam, lam_i_new, lam_i, jnp.where(merge, 0.0, lam_j), lam_j)
+        radius = upd(c.radius, ri_new, ri, rj, rj)
+        mass = upd(c.mass, mi_new, mi, mj, mj)
+        tp = upd(c.tp, t, c.tp[pi], t, c.tp[pj])
+        dead = jnp.zeros((n_slots,), bool).at[pj].max(merge)
+        n_prim = c.n_primary.at[pi].add(jnp.where(merge, c.n_primary[pj], 0))
+        n_prim = n_prim.at[pj].add(jnp.where(merge, -c.n_primary[pj], 0))
+        j_c_event = jnp.where(accept, j_c, 0.0)
+        cohesive = c.cohesive.at[pi].add(j_c_event).at[pj].add(j_c_event)
+        return c.replace(
+            x=x, v=v, w=w, tp=tp, acc=acc_arr, lam=lam, radius=radius, mass=mass,
+            alive=c.alive & ~dead, n_primary=n_prim,
+            pair_collisions=c.pair_collisions + jnp.sum(accept, dtype=jnp.int32),
+            merges=c.merges + jnp.sum(merge, dtype=jnp.int32),
+            merges_soft=c.merges_soft + jnp.sum(jnp.where(accept, soft, 0.0)),
+            cohesive=cohesive,
+        )
+
+    # ------------------------------------------------------------------ rounds
+    def collision_round(params, c: _Carry, pi, pj, pvalid, t_abs, with_pairs: bool):
+        alpha = curvature(c)
+        t_wall, which = wall_events(c, alpha)
+        t_wall_sg = jax.lax.stop_gradient(t_wall)
+        if with_pairs:
+            t_pair = pair_events(c, alpha, pi, pj, pvalid)
+            tp_sg = jax.lax.stop_gradient(t_pair)
+            pmin = _scatter_min(n_slots, pi, tp_sg)
+            pmin = jnp.minimum(pmin, _scatter_min(n_slots, pj, tp_sg))
+            k = jnp.arange(n_pairs)
+            tie_i = jnp.where(tp_sg == pmin[pi], k, n_pairs)
+            tie_j = jnp.where(tp_sg == pmin[pj], k, n_pairs)
+            win = _scatter_min(n_slots, pi, tie_i, fill=n_pairs)
+            win = jnp.minimum(win, _scatter_min(n_slots, pj, tie_j, fill=n_pairs))
+            accept_pair = (
+                jnp.isfinite(tp_sg)
+                & (tp_sg <= t_wall_sg[pi]) & (tp_sg <= t_wall_sg[pj])
+                & (win[pi] == k) & (win[pj] == k)
+            )
+            busy = jnp.zeros((n_slots,), bool).at[pi].max(accept_pair)
+            busy = busy.at[pj].max(accept_pair)
+            accept_wall = jnp.isfinite(t_wall_sg) & (t_wall_sg <= pmin) & ~busy
+            c = apply_pairs(params, c, alpha, pi, pj, t_pair, accept_pair, t_abs)
+            c = apply_walls(params, c, alpha, t_wall, which, accept_wall)
+        else:
+            accept_wall = jnp.isfinite(t_wall_sg)
+            c = apply_walls(params, c, alpha, t_wall, which, accept_wall)
+        return c
+
+    # ------------------------------------------------------------------ step
+    def step(params: Params, state: ParticleState, nbrs: Neighbors):
+        nbrs = nbrs.update(state.position)
+        alive = state.alive
+        x0, v0 = state.position, state.velocity
+        lam, acc = fluid.coefficients(config, params, x0, v0, state.radius,
+                                      state.mass, state.time)
+        lam = jnp.where(alive, lam, 0.0)
+        acc = jnp.where(alive[:, None], acc, 0.0)
+        v0 = jnp.where(alive[:, None], v0, 0.0)
+        c = _Carry(
+            x=x0, v=v0, w=state.spin, tp=jnp.zeros_like(state.radius), lam=lam,
+            acc=acc, radius=state.radius, mass=state.mass, alive=alive,
+            n_primary=state.n_primary,
+            pair_collisions=jnp.zeros((), jnp.int32),
+            wall_collisions=jnp.zeros((), jnp.int32),
+            merges=jnp.zeros((), jnp.int32),
+            merges_soft=jnp.zeros((), x0.dtype),
+            wall_impulse=jnp.zeros((dim,), x0.dtype),
+            cohesive=jnp.zeros_like(state.radius),
+        )
+
+        # Candidate pairs: those that can touch within the step (one pass).
+        pad = jnp.full((1,), n_slots, nbrs.idx.dtype)  # never empty
+        ii = jnp.concatenate([nbrs.idx[0], pad])
+        jj = jnp.concatenate([nbrs.idx[1], pad])
+        listed = (ii < n_slots) & (jj < n_slots)
+        ii = jnp.where(listed, ii, 0)
+        jj = jnp.where(listed, jj, 0)
+        alpha0 = jax.lax.stop_gradient(curvature(c))
+        speed = contact.safe_norm(jax.lax.stop_gradient(v0))
+        reach = 2.0 * speed * dt + 0.5 * contact.safe_norm(alpha0) * dt * dt
+        xs = jax.lax.stop_gradient(x0)
+        gap = contact.safe_norm(xs[jj] - xs[ii]) - state.radius[ii] - state.radius[jj]
+        near = listed & alive[ii] & alive[jj] & (gap <= reach[ii] + reach[jj] +
+                                                  1e-9 * state.radius[ii])
+        n_near = jnp.sum(near, dtype=jnp.int32)
+        (sel,) = jnp.nonzero(near, size=n_pairs, fill_value=0)
+        pvalid = jnp.arange(n_pairs) < n_near
+        pi, pj = ii[sel], jj[sel]
+
+        def body(_, c):
+            return collision_round(params, c, pi, pj, pvalid, state.time, True)
+
+        c = jax.lax.fori_loop(0, config.n_rounds, body, c)
+        for _ in range(config.wall_rounds):
+            c = collision_round(params, c, pi, pj, pvalid, state.time, False)
+
+        xf, vf = fluid.fly(c.x, c.v, c.lam, c.acc, dt - c.tp)
+        xf = jnp.where(c.alive[:, None], xf, c.x)
+        vf = jnp.where(c.alive[:, None], vf, 0.0)
+        xf, n_over, max_over = _project(xf, c.radius, c.mass, c.alive, pi, pj, pvalid)
+
+        status = jnp.zeros((), jnp.int32)
+        status |= jnp.where(nbrs.did_overflow, int(Status.NEIGHBOR_OVERFLOW), 0)
+        status |= jnp.where(n_near > n_pairs, int(Status.PAIR_OVERFLOW), 0)
+        if not nbrs.all_pairs:
+            r_max = jnp.max(jnp.where(c.alive, c.radius, 0.0))
+            travel = jnp.max(jnp.where(alive, reach, 0.0))
+            status |= jnp.where(2.0 * r_max + 2.0 * travel > nbrs.cutoff,
+                                int(Status.CUTOFF_TOO_SMALL), 0)
+        finite = jnp.all(jnp.isfinite(xf)) & jnp.all(jnp.isfinite(vf))
+        status |= jnp.where(finite, 0, int(Status.NONFINITE))
+        outside = c.alive[:, None] & ((xf < 0) | (xf > box))
+        status |= jnp.where(jnp.any(outside), int(Status.OUTSIDE_BOX), 0)
+
+        new_state = state.replace(
+            position=xf, velocity=vf, spin=jnp.where(c.alive[:, None], c.w, 0.0),
+            radius=c.radius, mass=c.mass, alive=c.alive, n_primary=c.n_primary,
+            time=state.time + dt,
+        )
+        info = StepInfo(
+            status=status,
+            pair_collisions=c.pair_collisions,
+            wall_collisions=c.wall_collisions,
+            merges=c.merges,
+            merges_soft=c.merges_soft,
+            wall_impulse=c.wall_impulse,
+            cohesive_impulse=c.cohesive,
+            overlaps=n_over,
+            max_overlap=max_over,
+            candidates=n_near.astype(jnp.int32),
+        )
+        return new_state, nbrs, info
+
+    def _project(x, radius, mass, alive, pi, pj, pvalid):
+        """Separate residual overlaps (mass-weighted: centre of mass unchanged)."""
+        ok = pvalid & alive[pi] & alive[pj]
+        tol = config.overlap_tolerance
+        r = radius[:, None]
+
+        def pair_overlap(x):
+            d = x[pj] - x[pi]
+            dist = contact.safe_norm(d)
+            reach_ = radius[pi] + radius[pj]
+            over = jnp.where(ok, reach_ - dist, 0.0)
+            n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
+            return over, n, reach_
+
+        over0, _, reach0 = pair_overlap(x)
+        wall_over0 = jnp.maximum(jnp.maximum(r - x, x + r - box), 0.0)
+        wall_over0 = jnp.where(alive[:, None], wall_over0, 0.0)
+        rel_pair = over0 / reach0
+        rel_wall = wall_over0 / r
+        n_over = jnp.sum(rel_pair > tol, dtype=jnp.int32) + jnp.sum(rel_wall > tol,
+                                                                dtype=jnp.int32)
+        max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0),
+                               jnp.max(rel_wall, initial=0.0))
+        wi = (mass[pj] / (mass[pi] + mass[pj]))
+        for _ in range(config.projection_iterations):
+            over, n, reach_ = pair_overlap(x)
+            push = jnp.where(over > tol * reach_, over, 0.0)
+            x = x.at[pi].add(-(push * wi)[:, None] * n)
+            x = x.at[pj].add((push * (1.0 - wi))[:, None] * n)
+            lo = jnp.minimum(x - r, 0.0)
+            hi = jnp.maximum(x + r - box, 0.0)
+            fix = alive[:, None] & ((-lo > tol * r) | (hi > tol * r))
+            x = jnp.where(fix, x - lo - hi, x)
+        return x, n_over.astype(jnp.int32), max_over
+
+    return step
+
+
+def total_momentum(state: ParticleState):
+    """Sum of m v over alive slots (N s)."""
+    return jnp.sum(jnp.where(state.alive[:, None], state.mass[:, None] *
+                             state.velocity, 0.0), axis=0)
+
+
+def kinetic_energy(state: ParticleState):
+    """Translational plus rotational kinetic energy of alive slots (J)."""
+    m = jnp.where(state.alive, state.mass, 0.0)
+    trans = 0.5 * jnp.sum(m * jnp.sum(state.velocity**2, axis=-1))
+    inert = contact.inertia(m, state.radius)
+    rot = 0.5 * jnp.sum(inert * jnp.sum(state.spin**2, axis=-1))
+    return trans + rot
+
+
+def angular_momentum(state: ParticleState, origin=None):
+    """Total angular momentum about ``origin`` (z-scalar in 2-D) of alive slots."""
+    origin = jnp.zeros(state.position.shape[-1]) if origin is None else origin
+    m = jnp.where(state.alive, state.mass, 0.0)
+    rel = state.position - origin
+    p = m[:, None] * state.velocity
+    orb = contact.cross_nj(rel, p)
+    spin = contact.inertia(m, state.radius)[:, None] * state.spin
+    return jnp.sum(orb + spin, axis=0)
+
