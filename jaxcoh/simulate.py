@@ -12,6 +12,7 @@ saved start on overflow, and raises a typed error with a readable message otherw
 from __future__ import annotations
 
 import dataclasses
+import math
 import time as _time
 from collections.abc import Callable
 
@@ -188,10 +189,13 @@ def run(
     nbrs: nb.Neighbors | None = None,
     chunk_steps: int = 100,
     record_every: int = 10,
-    progress: Callable[[dict], None] | None = None,
+    progress: Callable[[dict], None] | bool | None = None,
     runner: Runner | None = None,
     max_reallocations: int = 8,
     validate: bool = True,
+    checkpoint_every: int = 0,
+    checkpoint_path=None,
+    resume: bool = False,
 ) -> RunResult:
     """Host driver: run ``n_steps`` in chunks, recover from overflow, raise on errors.
 
@@ -201,10 +205,17 @@ def run(
       nbrs: a neighbour list; allocated when None.
       chunk_steps: steps per compiled chunk (the unit of overflow recovery).
       record_every: record a frame every that many steps (divides chunk_steps).
-      progress: called after each chunk with a dict (steps, time, rate, eta).
+      progress: called after each chunk with a dict (steps, total_steps, time,
+        rate in steps/s, eta in s); ``True`` prints one updating line on stderr.
       runner: a :class:`Runner` to reuse compiled chunks.
       max_reallocations: give up growing the neighbour list after this many tries.
       validate: check ``params`` on the host first.
+      checkpoint_every: write a checkpoint to ``checkpoint_path`` every that many
+        chunks (0: never). A checkpoint holds the state, the neighbour list, the
+        totals and the frames so far.
+      checkpoint_path: the checkpoint file (``.npz``).
+      resume: continue from ``checkpoint_path`` when it exists. The result is
+        bit-identical to the uninterrupted run with the same inputs.
 
     Raises:
       NeighborListOverflow: the list could not be grown enough.
@@ -214,15 +225,35 @@ def run(
         params.validate()
     if n_steps < 0:
         raise ValueError(f"n_steps={n_steps} must be >= 0")
+    if (checkpoint_every or resume) and checkpoint_path is None:
+        raise ValueError("checkpoint_every / resume need a checkpoint_path")
+    if progress is True:
+        progress = print_progress()
+    elif progress is False:
+        progress = None
     runner = runner or Runner(config, chunk_steps, record_every)
     if nbrs is None:
-        nbrs = nb.allocate(config, state)
+        alloc = _Allocation(state, {})
+        nbrs = alloc.make(config)
+    else:
+        alloc = None  # a caller's list: resumable only through its own arrays
     n_chunks = -(-n_steps // runner.chunk_steps)
     frames: list[dict] = []
     total = None
     reallocs = 0
-    start = _time.perf_counter()
     k = 0
+    if resume and checkpoint_path is not None and _exists(checkpoint_path):
+        ck = _load_checkpoint(checkpoint_path, config, state)
+        if ck["pair_capacity"] != config.pair_capacity:
+            config = config.replace(pair_capacity=ck["pair_capacity"])
+            runner = Runner(config, runner.chunk_steps, runner.record_every,
+                            runner.observe)
+        state, nbrs, total, k = ck["state"], ck["nbrs"], ck["total"], ck["chunk"]
+        alloc, reallocs = ck["alloc"], ck["reallocations"]
+        if ck["frames"]:
+            frames.append(ck["frames"])
+    start = _time.perf_counter()
+    k0 = k
     while k < n_chunks:
         new_state, new_nbrs, tot, rec = runner.chunk(params, state, nbrs)
         status = Status(int(tot.status))
@@ -243,7 +274,8 @@ def run(
             need = None
             if status & Status.CUTOFF_TOO_SMALL:
                 need = nb.required_cutoff(config, state) * 1.5
-            nbrs = nb.grow(config, state, nbrs, need_cutoff=need)
+            alloc = _Allocation.grown(config, state, nbrs, need)
+            nbrs = alloc.make(config)
             continue  # repeat the chunk from its saved start
         if status & _ERROR_BITS:
             _raise_state_error(status, new_state, k * runner.chunk_steps)
@@ -260,20 +292,141 @@ def run(
             rec.update(base)
             frames.append(rec)
         k += 1
+        if checkpoint_every and (k % checkpoint_every == 0) and k < n_chunks:
+            if alloc is None:
+                raise ValueError("checkpoints need run() to allocate the neighbour "
+                                 "list (pass nbrs=None)")
+            _save_checkpoint(checkpoint_path, config, state, nbrs, total,
+                             _join_frames(frames, keep_base=True), k, alloc, reallocs)
         if progress is not None:
             elapsed = _time.perf_counter() - start
             done = k * runner.chunk_steps
-            rate = done / max(elapsed, 1e-12)
+            rate = (k - k0) * runner.chunk_steps / max(elapsed, 1e-12)
             progress(dict(steps=done, total_steps=n_chunks * runner.chunk_steps,
                           time=float(state.time), rate=rate,
                           eta=(n_chunks * runner.chunk_steps - done) / rate))
-    out = {}
-    if frames:
-        keys = [key for key in frames[0] if not key.startswith("_base_")]
-        out = {key: np.concatenate([f[key] for f in frames]) for key in keys}
-    return RunResult(state=state, nbrs=nbrs, frames=out, totals=total,
-                     steps=n_chunks * runner.chunk_steps,
+    return RunResult(state=state, nbrs=nbrs, frames=_join_frames(frames),
+                     totals=total, steps=n_chunks * runner.chunk_steps,
                      wall_time=_time.perf_counter() - start, reallocations=reallocs)
+
+
+def print_progress(stream=None, min_interval: float = 0.5) -> Callable[[dict], None]:
+    """A ``progress`` callback printing one updating line: steps, simulated time,
+    rate and ETA (to ``stream``, default stderr)."""
+    import sys
+
+    stream = stream or sys.stderr
+    last = [-math.inf]
+
+    def show(p: dict):
+        now = _time.perf_counter()
+        final = p["steps"] >= p["total_steps"]
+        if not final and now - last[0] < min_interval:
+            return
+        last[0] = now
+        end = "\n" if final else "\r"
+        stream.write(
+            f"step {p['steps']}/{p['total_steps']}  t = {p['time']:.4g} s  "
+            f"{p['rate']:.0f} steps/s  ETA {p['eta']:.0f} s   {end}")
+        stream.flush()
+
+    return show
+
+
+def _join_frames(frames: list[dict], keep_base: bool = False) -> dict:
+    if not frames:
+        return {}
+    keys = [key for key in frames[0] if keep_base or not key.startswith("_base_")]
+    out = {key: np.concatenate([np.atleast_1d(f[key]) if key.startswith("_base_")
+                                else f[key] for f in frames]) for key in keys}
+    for key in keys:  # one base: the last chunk's
+        if key.startswith("_base_"):
+            out[key] = frames[-1][key]
+    return out
+
+
+@dataclasses.dataclass
+class _Allocation:
+    """How the current neighbour list was allocated (state and arguments), so a
+    resumed run rebuilds exactly the same list structure (static shapes)."""
+
+    state: ParticleState
+    kwargs: dict
+
+    def make(self, config: Config) -> nb.Neighbors:
+        return nb.allocate(config, self.state, **self.kwargs)
+
+    @classmethod
+    def grown(cls, config, state, nbrs, need_cutoff=None) -> _Allocation:
+        """The arguments :func:`jaxcoh.neighbors.grow` uses (mirrored here)."""
+        if need_cutoff is not None and need_cutoff > nbrs.cutoff:
+            return cls(state, dict(cutoff=1.5 * need_cutoff))
+        extra = max(int(0.5 * nbrs.idx.shape[1]), 64, config.capacity)
+        return cls(state, dict(cutoff=nbrs.cutoff, skin=nbrs.skin or None,
+                               extra_capacity=extra))
+
+
+_STATE_FIELDS = [f.name for f in dataclasses.fields(ParticleState)]
+
+
+def _exists(path) -> bool:
+    import os
+
+    return os.path.exists(path)
+
+
+def _save_checkpoint(path, config, state, nbrs, total, frames, chunk, alloc, reallocs):
+    """Write a checkpoint atomically (``path`` is replaced only when complete)."""
+    import json
+    import os
+
+    arrays = {}
+    for name in _STATE_FIELDS:
+        arrays["state/" + name] = np.asarray(getattr(state, name))
+        arrays["alloc_state/" + name] = np.asarray(getattr(alloc.state, name))
+    for i, leaf in enumerate(jax.tree.leaves(nbrs)):
+        arrays[f"nbrs/{i}"] = np.asarray(leaf)
+    for f in dataclasses.fields(StepInfo):
+        arrays["total/" + f.name] = np.asarray(getattr(total, f.name))
+    for key, v in frames.items():
+        arrays["frames/" + key] = np.asarray(v)
+    meta = dict(chunk=chunk, reallocations=reallocs, pair_capacity=config.pair_capacity,
+                alloc_kwargs=alloc.kwargs, n_nbrs_leaves=len(jax.tree.leaves(nbrs)))
+    arrays["meta"] = np.asarray(json.dumps(meta))
+    tmp = str(path) + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def _load_checkpoint(path, config, state_like):
+    import json
+
+    with np.load(path) as z:
+        meta = json.loads(str(z["meta"]))
+
+        def st(prefix):
+            return ParticleState(**{
+                n: jnp.asarray(z[prefix + n], dtype=getattr(state_like, n).dtype)
+                for n in _STATE_FIELDS})
+
+        state = st("state/")
+        alloc = _Allocation(st("alloc_state/"), meta["alloc_kwargs"])
+        cfg = config.replace(pair_capacity=meta["pair_capacity"])
+        fresh = alloc.make(cfg)
+        leaves, treedef = jax.tree.flatten(fresh)
+        saved = [z[f"nbrs/{i}"] for i in range(meta["n_nbrs_leaves"])]
+        if len(saved) != len(leaves) or any(
+                np.shape(a) != np.shape(b) for a, b in zip(saved, leaves, strict=True)):
+            raise ValueError(f"checkpoint {str(path)!r} does not match this "
+                             "simulation's neighbour list; delete it to start afresh")
+        nbrs = jax.tree.unflatten(treedef, [
+            jnp.asarray(a, dtype=b.dtype) for a, b in zip(saved, leaves, strict=True)])
+        total = StepInfo(**{f.name: jnp.asarray(z["total/" + f.name])
+                            for f in dataclasses.fields(StepInfo)})
+        frames = {k[len("frames/"):]: z[k] for k in z.files if k.startswith("frames/")}
+    return dict(state=state, nbrs=nbrs, total=total, chunk=meta["chunk"], alloc=alloc,
+                reallocations=meta["reallocations"], frames=frames,
+                pair_capacity=meta["pair_capacity"])
 
 
 def _raise_state_error(status: Status, state: ParticleState, step: int):

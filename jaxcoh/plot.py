@@ -1,0 +1,211 @@
+"""Figures and animations of a run (matplotlib, Agg backend; no display needed).
+
+Every function takes a :class:`jaxcoh.io.RunData` (or a run directory) and writes one
+file. 3-D runs are drawn projected on the x-y plane (y up, the gravity axis).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.collections import EllipseCollection  # noqa: E402
+
+from jaxcoh import io  # noqa: E402
+
+UM = 1e6  # plot lengths in micrometres when the box is small
+
+
+def _data(run) -> io.RunData:
+    return run if isinstance(run, io.RunData) else io.load_run(run)
+
+
+def _scale(box) -> tuple[float, str]:
+    return (UM, "um") if max(box) < 1e-2 else (1.0, "m")
+
+
+def _circles(ax, pos, radius, colors, scale, cmap="viridis", norm=None):
+    coll = EllipseCollection(2 * radius * scale, 2 * radius * scale,
+                             np.zeros_like(radius), units="xy",
+                             offsets=pos[:, :2] * scale, offset_transform=ax.transData,
+                             cmap=cmap, norm=norm, edgecolors="k", linewidths=0.2)
+    coll.set_array(np.asarray(colors, dtype=float))
+    ax.add_collection(coll)
+    return coll
+
+
+def _box_axes(ax, box, scale, unit):
+    ax.set_xlim(0, box[0] * scale)
+    ax.set_ylim(0, box[1] * scale)
+    ax.set_aspect("equal")
+    ax.set_xlabel(f"x ({unit})")
+    ax.set_ylabel(f"y ({unit})")
+
+
+def trajectories(run, path, max_tracks: int = 200) -> Path:
+    """Paths of the particles in the box (x-y), final bodies drawn as discs coloured
+    by their number of primary particles."""
+    d = _data(run)
+    f = d.frames
+    box = d.config.box
+    s, unit = _scale(box)
+    fig, ax = plt.subplots(figsize=(5.5, 5))
+    pos = f["position"]
+    alive = f["alive"]
+    slots = np.nonzero(alive[0])[0][:max_tracks]
+    for i in slots:
+        live = alive[:, i]
+        ax.plot(pos[live, i, 0] * s, pos[live, i, 1] * s, lw=0.6, alpha=0.6)
+    last = io.frame_particles(f, -1)
+    coll = _circles(ax, last["position"], last["radius"], last["n_primary"], s)
+    fig.colorbar(coll, ax=ax, label="primary particles per body")
+    _box_axes(ax, box, s, unit)
+    ax.set_title(f"trajectories, t = {last['time']:.3g} s")
+    return _save(fig, path)
+
+
+def heights(run, path, max_tracks: int = 100) -> Path:
+    """Height (y) of the particles against time, with the mean height."""
+    d = _data(run)
+    f = d.frames
+    s, unit = _scale(d.config.box)
+    t = f["time"]
+    y = f["position"][:, :, 1]
+    alive = f["alive"].astype(bool)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for i in np.nonzero(alive[0])[0][:max_tracks]:
+        live = alive[:, i]
+        ax.plot(t[live], y[live, i] * s, lw=0.6, alpha=0.5)
+    mean = np.array([y[k][alive[k]].mean() if alive[k].any() else np.nan
+                     for k in range(len(t))])
+    ax.plot(t, mean * s, "k", lw=2, label="mean height")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel(f"height y ({unit})")
+    ax.set_ylim(0, d.config.box[1] * s)
+    ax.legend(loc="upper right")
+    ax.set_title("height against time")
+    return _save(fig, path)
+
+
+def velocity_distributions(run, path) -> Path:
+    """Histograms of v_x, v_y and |v| at the first and the last frame."""
+    d = _data(run)
+    f = d.frames
+    fig, axes = plt.subplots(1, 3, figsize=(11, 3.5))
+    for k, label in ((0, "start"), (-1, "end")):
+        p = io.frame_particles(f, k)
+        v = p["velocity"]
+        for ax, comp, name in ((axes[0], v[:, 0], "v_x"), (axes[1], v[:, 1], "v_y"),
+                               (axes[2], np.linalg.norm(v, axis=-1), "|v|")):
+            ax.hist(comp, bins=30, alpha=0.55, label=f"{label} (t = {p['time']:.3g} s)")
+            ax.set_xlabel(f"{name} (m/s)")
+    axes[0].set_ylabel("bodies")
+    axes[2].legend(fontsize=8)
+    fig.suptitle("velocity distributions")
+    return _save(fig, path)
+
+
+def collisions(run, path) -> Path:
+    """Accumulated particle-particle collisions, wall collisions and merges
+    (agglomerations) against time."""
+    d = _data(run)
+    f = d.frames
+    t = f["time"]
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(t, f["collisions"], label="particle-particle collisions")
+    ax.plot(t, f["merges"], label="agglomerations (merges)")
+    ax.set_xlabel("time (s)")
+    ax.set_ylabel("accumulated count")
+    ax2 = ax.twinx()
+    ax2.plot(t, f["wall_collisions"], "C2--", lw=1, label="wall collisions")
+    ax2.set_ylabel("accumulated wall collisions")
+    h1, l1 = ax.get_legend_handles_labels()
+    h2, l2 = ax2.get_legend_handles_labels()
+    ax.legend(h1 + h2, l1 + l2, loc="upper left", fontsize=8)
+    ax.set_title("collisions and agglomerations")
+    return _save(fig, path)
+
+
+def size_distribution(run, path) -> Path:
+    """Number of bodies with 1, 2, 3... primary particles, at the start and the end."""
+    d = _data(run)
+    f = d.frames
+    fig, ax = plt.subplots(figsize=(6, 4))
+    for k, label in ((0, "start"), (-1, "end")):
+        p = io.frame_particles(f, k)
+        values, counts = np.unique(p["n_primary"], return_counts=True)
+        ax.bar(values + (0.2 if k else -0.2), counts, width=0.4,
+               label=f"{label} (t = {p['time']:.3g} s)")
+    ax.set_yscale("log")
+    ax.set_xlabel("primary particles per agglomerate")
+    ax.set_ylabel("number of bodies")
+    ax.legend()
+    ax.set_title("agglomerate size distribution")
+    return _save(fig, path)
+
+
+def animation(run, path, max_frames: int = 60, fps: int = 12, dpi: int = 60) -> Path:
+    """A GIF of the run (matplotlib's PillowWriter): discs coloured by the number of
+    primary particles of each body."""
+    from matplotlib.animation import FuncAnimation, PillowWriter
+    from matplotlib.colors import Normalize
+
+    d = _data(run)
+    f = d.frames
+    box = d.config.box
+    s, unit = _scale(box)
+    n = len(f["time"])
+    ks = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
+    top = max(2, int(f["n_primary"].max()))
+    norm = Normalize(1, top)
+    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    _box_axes(ax, box, s, unit)
+    state = {"coll": None}
+    title = ax.set_title("")
+
+    def draw(k):
+        if state["coll"] is not None:
+            state["coll"].remove()
+        p = io.frame_particles(f, k)
+        state["coll"] = _circles(ax, p["position"], p["radius"], p["n_primary"], s,
+                                 norm=norm)
+        title.set_text(f"t = {p['time']:.3g} s, {len(p['radius'])} bodies")
+        return (state["coll"], title)
+
+    anim = FuncAnimation(fig, draw, frames=ks, blit=False)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
+    plt.close(fig)
+    return path
+
+
+def all_figures(run, directory, gif: bool = True) -> list[Path]:
+    """Every figure (and the GIF) of a run into ``directory``; returns the paths."""
+    d = _data(run)
+    out = Path(directory)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = [
+        trajectories(d, out / "trajectories.png"),
+        heights(d, out / "height.png"),
+        velocity_distributions(d, out / "velocities.png"),
+        collisions(d, out / "collisions.png"),
+        size_distribution(d, out / "sizes.png"),
+    ]
+    if gif:
+        paths.append(animation(d, out / "animation.gif"))
+    return paths
+
+
+def _save(fig, path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
