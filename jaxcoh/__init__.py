@@ -30,3 +30,7 @@ __all__ = [
     "init_state",
     "make_step",
 ]
+
+# Product API (cases, runs on disk).
+from jaxcoh.io import load_run, save_run  # noqa: E402
+from jaxcoh.scenarios import build, load_case  # noqa: E402

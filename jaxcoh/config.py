@@ -61,7 +61,8 @@ class Config:
         inelastic and the pressing acceleration is carried by the contact.
       overlap_tolerance: relative overlap (of r_i + r_j, or r at a wall) beyond which
         the end-of-step projection separates bodies (momentum-free, mass-weighted).
-      projection_iterations: Jacobi sweeps of that projection.
+      projection_iterations: Jacobi sweeps of that projection and of the resting-
+        contact solvers (a stack of k bodies needs about k sweeps).
       cutoff: neighbour-list cutoff (m); ``None`` picks one from the initial state.
       skin: neighbour-list skin / rebuild threshold (m); ``None`` picks one.
       neighbor_capacity_multiplier: head-room of jax-md's neighbour buffer.
@@ -87,7 +88,7 @@ class Config:
     pair_capacity: int = 0
     rest_factor: float = 2.0
     overlap_tolerance: float = 1e-6
-    projection_iterations: int = 4
+    projection_iterations: int = 8
     cutoff: float | None = None
     skin: float | None = None
     neighbor_capacity_multiplier: float = 1.5

@@ -241,9 +241,16 @@ def allocate(
         cutoff = max(nb.required_cutoff(config, s) for s in members)
     cutoff = cutoff or config.cutoff
     skin = skin or config.skin or 0.5 * cutoff
-    lists = [nb.allocate(config, s, cutoff=cutoff, skin=skin,
-                         capacity_multiplier=capacity_multiplier,
-                         extra_capacity=extra_capacity) for s in members]
+    first = nb.allocate(config, members[0], cutoff=cutoff, skin=skin,
+                        capacity_multiplier=capacity_multiplier,
+                        extra_capacity=extra_capacity)
+    extra = config.capacity if extra_capacity is None else extra_capacity
+    # The other members are allocated by the first list's own jax-md builder (its
+    # ``update_fn`` with no previous list), so jax-md's jitted kernels compile once.
+    lists = [first] + [
+        dataclasses.replace(first, nl=first.nl.update_fn(s.position, None,
+                                                         extra_capacity=extra))
+        for s in members[1:]]
     return _pad_and_stack(config, members, lists, cutoff, skin, capacity_multiplier,
                           extra_capacity)
 

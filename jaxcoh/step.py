@@ -64,16 +64,21 @@ class StepInfo:
     candidates: jax.Array
 
 
-def first_root(g0, g1, g2, smax):
+def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0):
     """Earliest s in [0, smax] where the gap g0 + g1 s + g2 s^2 / 2 reaches 0.
 
     Returns inf when there is none. A touching or overlapping body (g0 <= 0) has its
     event at s = 0 if it approaches (g1 < 0) or is pressed on at rest (g1 <= 0,
-    g2 < 0). The root 2 g0 / (sqrt(g1^2 - 2 g2 g0) - g1) is the stable form of the
-    smaller positive root for both g1 < 0 and g2 < 0.
+    g2 < 0); approaches slower than 1e-6 ``slack`` (a resting-speed scale, m/s) and
+    accelerations below 1e-6 ``slack / dt`` count as none, so round-off in a resting
+    contact does not use up collision rounds. The root
+    2 g0 / (sqrt(g1^2 - 2 g2 g0) - g1) is the stable form of the smaller positive
+    root for both g1 < 0 and g2 < 0.
     """
     touching = g0 <= 0
-    now = (g1 < 0) | ((g1 <= 0) & (g2 < 0))
+    eps_v = 1e-6 * slack
+    eps_a = eps_v / dt
+    now = (g1 < -eps_v) | ((g1 <= eps_v) & (g2 < -eps_a))
     disc = g1 * g1 - 2.0 * g2 * g0
     pos = disc > 0
     sq = jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0)
@@ -82,6 +87,15 @@ def first_root(g0, g1, g2, smax):
     s = 2.0 * g0 / jnp.where(valid, den, 1.0)
     late = jnp.where(valid & (s <= smax), s, INF)
     return jnp.where(touching, jnp.where(now, 0.0, INF), late)
+
+
+def _stick_or_slide(g_ct, m_eff, bound):
+    """Tangential impulse: -(2/7) m* G_ct if within the Coulomb bound, else sliding."""
+    slip = contact.safe_norm(g_ct)
+    stick = (2.0 / 7.0) * m_eff * slip <= bound
+    t = g_ct / jnp.where(slip > 0, slip, 1.0)[:, None]
+    return jnp.where(stick[:, None], -(2.0 / 7.0) * m_eff[:, None] * g_ct,
+                     -bound[:, None] * t)
 
 
 def _scatter_min(n, index, values, fill=INF):
@@ -107,6 +121,7 @@ class _Carry:
     mass: jax.Array
     alive: jax.Array
     n_primary: jax.Array
+    v_rest: jax.Array  # resting-contact speed scale rest_factor |a - lam v| dt
     pair_collisions: jax.Array
     wall_collisions: jax.Array
     merges: jax.Array
@@ -146,8 +161,9 @@ def make_step(config: Config):
         """Earliest wall TOI per slot: (time, axis*2+side, s) ; side 0 = lower wall."""
         r = c.radius[:, None]
         smax = (dt - c.tp)[:, None]
-        lo = first_root(c.x - r, c.v, alpha, smax)
-        hi = first_root(box - r - c.x, -c.v, -alpha, smax)
+        slack = c.v_rest[:, None]
+        lo = first_root(c.x - r, c.v, alpha, smax, slack, dt)
+        hi = first_root(box - r - c.x, -c.v, -alpha, smax, slack, dt)
         s_all = jnp.stack([lo, hi], axis=-1).reshape(n_slots, 2 * dim)
         s_all = jnp.where(c.alive[:, None], s_all, INF)
         which = jnp.argmin(s_all, axis=-1)
@@ -162,8 +178,7 @@ def make_step(config: Config):
         t = jnp.where(accept, t_wall, c.tp)
         pos, vel = path(c, alpha, t)
         v_n = jnp.maximum(_dot(normal, vel), 0.0)
-        press = jnp.maximum(_dot(normal, c.acc), 0.0)
-        resting = v_n <= config.rest_factor * press * dt
+        resting = v_n <= c.v_rest
         e = jnp.where(resting, 0.0, params.restitution)
         g_c = vel + c.radius[:, None] * contact.cross_wn(c.w, normal)
         j = contact.impulse(normal, g_c, v_n, c.mass, e, params.friction,
@@ -205,7 +220,7 @@ def make_step(config: Config):
         g1 = _dot(n0, d1)
         g2 = _dot(n0, d2) + (_dot(d1, d1) - g1 * g1) / safe_dist
         smax = dt - t0
-        s = first_root(dist - reach, g1, g2, smax)
+        s = first_root(dist - reach, g1, g2, smax, c.v_rest[pi] + c.v_rest[pj], dt)
         # Newton on |d(s)|^2 = R^2 (exact for the parabolic paths).
         for _ in range(2):
             fin = jnp.isfinite(s) & (s > 0)
@@ -242,8 +257,7 @@ def make_step(config: Config):
         n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
         g = vi - vj
         v_n = jnp.maximum(_dot(n, g), 0.0)
-        press = jnp.maximum(_dot(n, c.acc[pi] - c.acc[pj]), 0.0)
-        resting = v_n <= config.rest_factor * press * dt
+        resting = v_n <= c.v_rest[pi] + c.v_rest[pj]
         e = jnp.where(resting, 0.0, params.restitution)
         m_eff = contact.reduced(mi, mj)
         j_c = contact.cohesive_impulse(config, params, mi, mj, ri, rj, v_n)
@@ -361,6 +375,8 @@ def make_step(config: Config):
             x=x0, v=v0, w=state.spin, tp=jnp.zeros_like(state.radius), lam=lam,
             acc=acc, radius=state.radius, mass=state.mass, alive=alive,
             n_primary=state.n_primary,
+            v_rest=config.rest_factor * dt * contact.safe_norm(
+                jax.lax.stop_gradient(acc - lam[:, None] * v0)),
             pair_collisions=jnp.zeros((), jnp.int32),
             wall_collisions=jnp.zeros((), jnp.int32),
             merges=jnp.zeros((), jnp.int32),
@@ -388,6 +404,9 @@ def make_step(config: Config):
         pvalid = jnp.arange(n_pairs) < n_near
         pi, pj = ii[sel], jj[sel]
 
+        acc_s, j_wall_s, j_pair_s = _support(c, pi, pj, pvalid)
+        c = c.replace(acc=acc_s)
+
         def body(_, c):
             return collision_round(params, c, pi, pj, pvalid, state.time, True)
 
@@ -399,6 +418,12 @@ def make_step(config: Config):
         xf = jnp.where(c.alive[:, None], xf, c.x)
         vf = jnp.where(c.alive[:, None], vf, 0.0)
         xf, n_over, max_over = _project(xf, c.radius, c.mass, c.alive, pi, pj, pvalid)
+        vf, j_wall_r, j_pair_r = _rest(xf, vf, c.radius, c.mass, c.alive, c.v_rest, pi,
+                                       pj, pvalid)
+        vf, wf, j_fric = _friction(params, xf, vf, c.w, c.radius, c.mass, c.alive, pi,
+                                   pj, pvalid, j_wall_s * dt + j_wall_r,
+                                   j_pair_s * dt + j_pair_r)
+        j_rest = jnp.sum(j_wall_s * dt + j_wall_r, axis=0) + j_fric
 
         status = jnp.zeros((), jnp.int32)
         status |= jnp.where(nbrs.did_overflow, int(Status.NEIGHBOR_OVERFLOW), 0)
@@ -414,7 +439,7 @@ def make_step(config: Config):
         status |= jnp.where(jnp.any(outside), int(Status.OUTSIDE_BOX), 0)
 
         new_state = state.replace(
-            position=xf, velocity=vf, spin=jnp.where(c.alive[:, None], c.w, 0.0),
+            position=xf, velocity=vf, spin=jnp.where(c.alive[:, None], wf, 0.0),
             radius=c.radius, mass=c.mass, alive=c.alive, n_primary=c.n_primary,
             time=state.time + dt,
         )
@@ -424,13 +449,166 @@ def make_step(config: Config):
             wall_collisions=c.wall_collisions,
             merges=c.merges,
             merges_soft=c.merges_soft,
-            wall_impulse=c.wall_impulse,
+            wall_impulse=c.wall_impulse + j_rest,
             cohesive_impulse=c.cohesive,
             overlaps=n_over,
             max_overlap=max_over,
             candidates=n_near.astype(jnp.int32),
         )
         return new_state, nbrs, info
+
+    def _contacts(x, radius, alive, v_rest, pi, pj, pvalid):
+        """Touching pairs (normal, mask) and touching walls (lower, upper masks).
+
+        Bodies touch when their gap is below the overlap tolerance or below the
+        distance a body at the resting speed scale covers in one step.
+        """
+        ok = pvalid & alive[pi] & alive[pj]
+        tol = jnp.maximum(config.overlap_tolerance, 1e-9)
+        r = radius[:, None]
+        d = x[pj] - x[pi]
+        dist = contact.safe_norm(d)
+        n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
+        reach = radius[pi] + radius[pj]
+        slack = jnp.maximum(2.0 * tol * reach, (v_rest[pi] + v_rest[pj]) * dt)
+        touch = ok & (dist - reach <= slack)
+        wall_slack = jnp.maximum(2.0 * tol * r, v_rest[:, None] * dt)
+        lo = alive[:, None] & (x - r <= wall_slack)
+        hi = alive[:, None] & (box - x - r <= wall_slack)
+        return n, touch, lo, hi
+
+    def _cancel(q, n, touch, lo, hi, mass, pi, pj):
+        """Jacobi sweeps cancelling the approaching normal part of q at contacts.
+
+        q is a per-body rate (velocity, or acceleration a - lam v). Walls cancel the
+        component into them; a pair cancels n . (q_i - q_j) > 0 with equal and
+        opposite changes split by mass, scaled by the inverse number of active
+        contacts of the busier body. A body held by a wall, or by a held body,
+        counts as immovable for its other contacts, so a stack of k bodies settles
+        in k sweeps (PHYSICS.md 7.5, resting contact). Returns (q, the change of q
+        by the walls (n, dim), the normal impulse-rate magnitude of each pair).
+        """
+        held = jnp.any(lo | hi, axis=-1)
+        mi, mj = mass[pi], mass[pj]
+        wall_dq = jnp.zeros_like(q)
+        pair_fn = jnp.zeros_like(mi)
+        for _ in range(config.projection_iterations):
+            lo_act = lo & (q < 0)
+            hi_act = hi & (q > 0)
+            dq = jnp.where(lo_act | hi_act, -q, 0.0)
+            q = q + dq
+            wall_dq = wall_dq + dq
+            press = _dot(n, q[pi] - q[pj])
+            act = touch & (press > 0)
+            hi_, hj_ = held[pi], held[pj]
+            wi = jnp.where(hi_, 0.0, jnp.where(hj_, 1.0, mj / (mi + mj)))
+            wj = jnp.where(hj_, 0.0, jnp.where(hi_, 1.0, mi / (mi + mj)))
+            cnt = jnp.zeros((n_slots,), q.dtype).at[pi].add(act).at[pj].add(act)
+            scale = 1.0 / jnp.maximum(jnp.maximum(cnt[pi], cnt[pj]), 1.0)
+            amt = jnp.where(act, press * scale, 0.0)[:, None] * n
+            q = q.at[pi].add(-wi[:, None] * amt).at[pj].add(wj[:, None] * amt)
+            pair_fn = pair_fn + jnp.where(act, press * scale, 0.0) * jnp.where(
+                hi_ & hj_, 0.0, mi * wi + jnp.where(hi_, mj, 0.0))
+            held = held.at[pj].max(act & hi_).at[pi].max(act & hj_)
+        lo_act = lo & (q < 0)
+        hi_act = hi & (q > 0)
+        dq = jnp.where(lo_act | hi_act, -q, 0.0)
+        return q + dq, wall_dq + dq, pair_fn
+
+    def _support(c: _Carry, pi, pj, pvalid):
+        """Resting contacts at the step start carry the accelerations pressing them.
+
+        For touching bodies that approach slower than the resting speed scale, the
+        part of the instantaneous acceleration a - lam v that would push them into
+        each other (or into a wall) is cancelled by contact forces (:func:`_cancel`).
+        Without it a stack sinks by g dt^2 / 2 per step and every resting contact
+        costs a collision round.
+        """
+        n, touch, lo, hi = _contacts(c.x, c.radius, c.alive, c.v_rest, pi, pj, pvalid)
+        v_n = _dot(n, c.v[pi] - c.v[pj])
+        touch = touch & (jnp.abs(v_n) <= c.v_rest[pi] + c.v_rest[pj])
+        slow = jnp.abs(c.v) <= c.v_rest[:, None]
+        lo, hi = lo & slow, hi & slow
+        drag = c.lam[:, None] * c.v
+
+        def solve(acc):
+            net, dq, fn = _cancel(acc - drag, n, touch, lo, hi, c.mass, pi, pj)
+            return net + drag, c.mass[:, None] * dq, fn
+
+        def skip(acc):
+            return acc, jnp.zeros_like(acc), jnp.zeros_like(c.mass[pi])
+
+        any_touch = jnp.any(touch) | jnp.any(lo) | jnp.any(hi)
+        return jax.lax.cond(any_touch, solve, skip, c.acc)
+
+    def _rest(x, v, radius, mass, alive, v_rest, pi, pj, pvalid):
+        """Resting contacts at the step end: stop slow approaches (plastic).
+
+        Touching bodies approaching slower than the resting speed scale get the
+        normal impulses that stop the approach (:func:`_cancel`). Returns
+        (v, impulse given by the walls).
+        """
+        n, touch, lo, hi = _contacts(x, radius, alive, v_rest, pi, pj, pvalid)
+        v_n = _dot(n, v[pi] - v[pj])
+        touch = touch & (v_n <= v_rest[pi] + v_rest[pj])
+        slow = jnp.abs(v) <= v_rest[:, None]
+        lo, hi = lo & slow, hi & slow
+
+        def solve(v):
+            v, dv, fn = _cancel(v, n, touch, lo, hi, mass, pi, pj)
+            return v, mass[:, None] * dv, fn
+
+        def skip(v):
+            return v, jnp.zeros_like(v), jnp.zeros_like(mass[pi])
+
+        any_touch = jnp.any(touch) | jnp.any(lo) | jnp.any(hi)
+        return jax.lax.cond(any_touch, solve, skip, v)
+
+    def _friction(params, x, v, w, radius, mass, alive, pi, pj, pvalid, j_wall, j_pair):
+        """Coulomb friction at resting contacts, bounded by f times their normal impulse.
+
+        ``j_wall`` (n, dim) and ``j_pair`` (k,) are the normal impulses the resting
+        contacts carried over the step. The tangential impulse stops the contact-point
+        slip when (2/7) m* |G_ct| <= f J_n, else slides with f J_n (PHYSICS.md 3),
+        Jacobi over contacts (scaled by the inverse contact count). Returns (v, w,
+        impulse given by the walls).
+        """
+        f = params.friction
+        inv_i = radius / contact.inertia(mass, radius)
+        # Walls, one axis at a time: normal -sign(J) e_k.
+        wall_j = jnp.zeros_like(v)
+        pair_on = pvalid & alive[pi] & alive[pj] & (j_pair > 0)
+        cnt = jnp.zeros((n_slots,), v.dtype).at[pi].add(pair_on).at[pj].add(pair_on)
+        cnt = cnt + jnp.sum(j_wall != 0, axis=-1)
+        scale_b = 1.0 / jnp.maximum(cnt, 1.0)
+        dv = jnp.zeros_like(v)
+        dw = jnp.zeros_like(w)
+        for k in range(dim):
+            jn = jnp.abs(j_wall[:, k])
+            normal = -jnp.sign(j_wall[:, k])[:, None] * jax.nn.one_hot(k, dim,
+                                                                          dtype=v.dtype)
+            g_c = v + radius[:, None] * contact.cross_wn(w, normal)
+            g_ct = g_c - _dot(g_c, normal)[:, None] * normal
+            jt = _stick_or_slide(g_ct, mass, f * jn) * scale_b[:, None]
+            jt = jnp.where((jn > 0)[:, None], jt, 0.0)
+            dv = dv + jt / mass[:, None]
+            dw = dw + inv_i[:, None] * contact.cross_nj(normal, jt)
+            wall_j = wall_j + jt
+        d = x[pj] - x[pi]
+        dist = contact.safe_norm(d)
+        n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
+        g = v[pi] - v[pj]
+        g_c = g + radius[pi][:, None] * contact.cross_wn(w[pi], n) + \
+            radius[pj][:, None] * contact.cross_wn(w[pj], n)
+        g_ct = g_c - _dot(g_c, n)[:, None] * n
+        m_eff = contact.reduced(mass[pi], mass[pj])
+        scale = jnp.minimum(scale_b[pi], scale_b[pj])
+        jt = _stick_or_slide(g_ct, m_eff, f * j_pair) * scale[:, None]
+        jt = jnp.where(pair_on[:, None], jt, 0.0)
+        nxj = contact.cross_nj(n, jt)
+        dv = dv.at[pi].add(jt / mass[pi][:, None]).at[pj].add(-jt / mass[pj][:, None])
+        dw = dw.at[pi].add(inv_i[pi][:, None] * nxj).at[pj].add(inv_i[pj][:, None] * nxj)
+        return v + dv, w + dw, jnp.sum(wall_j, axis=0)
 
     def _project(x, radius, mass, alive, pi, pj, pvalid):
         """Separate residual overlaps (mass-weighted: centre of mass unchanged)."""
