@@ -178,7 +178,8 @@ def quick(case):
     concentration, 100 steps) for tests."""
     dim = case.data["case"]["dim"]
     return case.override(
-        box={"size": [1.5e-4] * dim}, particles={"n": 40}, time={"duration": 100 * case.data["time"]["dt"],
+        box={"size": [1.5e-4] * dim}, particles={"n": 40},
+        time={"duration": 100 * case.data["time"]["dt"],
                                    "chunk_steps": 50, "record_every": 10})
 
 

@@ -156,7 +156,8 @@ def _rsa(r, lo, hi, rng, gap, max_tries: int = 200):
         b = hi - ri - 0.5 * gap
         if np.any(b < a):
             raise ConfigError(
-                f"particle {int(i)} (diameter {2 * ri:.4g} m) does not fit in the region "
+                f"particle {int(i)} (diameter {2 * ri:.4g} m) does not fit in the "
+                "region "
                 f"{(hi - lo).tolist()} m")
         tries = rng.uniform(a, b, (max_tries, dim))
         for x in tries:

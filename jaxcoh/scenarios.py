@@ -16,12 +16,12 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-import tomllib
 from importlib import resources
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import tomllib
 
 from jaxcoh import initial
 from jaxcoh.config import COHESION_LAWS, CRITERIA, DRAG_LAWS, FRICTION_LOADS, Config
@@ -240,7 +240,8 @@ def _check_field(where, key, f: Field, v, dim):
     if f.kind == "matrix":
         if not isinstance(v, list):
             _fail(where, f"{key} = {v!r} must be a list of [x, y(, z)] ({f.unit})")
-        return [_check_field(where, f"{key}[{k}]", dataclasses.replace(f, kind="vector"),
+        row = dataclasses.replace(f, kind="vector")
+        return [_check_field(where, f"{key}[{k}]", row,
                              x, dim) for k, x in enumerate(v)]
     # vectors
     if not isinstance(v, list):
@@ -395,7 +396,8 @@ def make_flow(flow: dict, box) -> Any:
     kind = flow["kind"]
     if kind == "none":
         return None
-    key = (kind, float(flow["shear_rate"]), float(flow["amplitude"]), int(flow["cells"]),
+    key = (kind, float(flow["shear_rate"]), float(flow["amplitude"]),
+           int(flow["cells"]),
            tuple(float(b) for b in box))
     if key not in _FLOWS:
         _FLOWS[key] = _build_flow(*key)
@@ -475,7 +477,8 @@ def make_particles(case: Case) -> dict:
                 path = Path(case.base_dir) / path
             parts = initial.from_file(path)
             if parts["position"].shape[1] != dim:
-                raise ConfigError(f"file {str(path)!r} holds {parts['position'].shape[1]}"
+                got = parts["position"].shape[1]
+                raise ConfigError(f"file {str(path)!r} holds {got}"
                                   f"-D positions; the case has dim = {dim}")
             if parts["velocity"] is None:
                 parts["velocity"] = initial.velocities(
@@ -528,7 +531,8 @@ def reference_markdown() -> str:
     """The case-file reference (every field, default, unit) as Markdown tables."""
     lines = []
     for section, fields in SCHEMA.items():
-        lines += [f"**[{section}]**", "", "| field | default | unit | allowed | meaning |",
+        lines += [f"**[{section}]**", "",
+                  "| field | default | unit | allowed | meaning |",
                   "|---|---|---|---|---|"]
         for key, f in fields.items():
             default = "preset" if f.default is None else _toml(f.default)

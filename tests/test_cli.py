@@ -28,8 +28,8 @@ def write_case(tmp_path, text):
     ("[params]\nrestitutoin = 0.9\n", ["'restitutoin'", "allowed fields"]),
     ("[time]\ndt = -1.0\n", ["dt = -1.0", "(0, inf)"]),
     ("[box]\nsize = [0.0, 1.0]\n", ["size[0] = 0.0"]),
-    ("[box]\nsize = [1.0, 1.0]\n[particles]\nplacement = 'given'\npositions = [[0.5, 0.5], [0.5, 0.5]]\n"
-     "radii = [0.1]\n", ["overlap"]),
+    ("[box]\nsize = [1.0, 1.0]\n[particles]\nplacement = 'given'\n"
+     "positions = [[0.5, 0.5], [0.5, 0.5]]\nradii = [0.1]\n", ["overlap"]),
     ("[box\n", ["invalid TOML"]),
 ])
 def test_bad_case_one_line_status_2(tmp_path, capsys, text, words):

@@ -190,3 +190,13 @@ def test_reference_lists_every_field_with_unit():
         for key, f in fields.items():
             assert f"| `{key}` |" in ref
             assert f.unit
+
+
+def test_readme_reference_and_top_level_cases_are_in_sync():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    assert scenarios.reference_markdown() in (root / "README.md").read_text()
+    for name in scenarios.builtin_names():
+        shipped = (root / "jaxcoh" / "cases" / f"{name}.toml").read_text()
+        assert (root / "cases" / f"{name}.toml").read_text() == shipped, name
