@@ -255,6 +255,28 @@ def allocate(
                           extra_capacity)
 
 
+_BUILDERS: dict = {}
+
+
+def _shared_statics(config, template, mult, dtype) -> nb.Neighbors:
+    """The template with the jax-md builder cached for its (box, cutoff, skin).
+
+    A jax-md list carries its builder closures (``update_fn``, ``cell_list_fn``) as
+    static pytree fields, so two allocations never share a treedef and every
+    reallocation would recompile the chunk even at identical shapes. Lists built for
+    the same box, cutoff, skin, multiplier and dtype have interchangeable builders:
+    reuse the first one seen.
+    """
+    mult = mult or config.neighbor_capacity_multiplier
+    key = (config.box, template.cutoff, template.skin, template.all_pairs, float(mult),
+           np.dtype(dtype).name)
+    fns = _BUILDERS.setdefault(key, (template.nl.update_fn, template.nl.cell_list_fn))
+    if len(_BUILDERS) > 256:
+        _BUILDERS.pop(next(iter(_BUILDERS)))
+    inner = dataclasses.replace(template.nl, update_fn=fns[0], cell_list_fn=fns[1])
+    return dataclasses.replace(template, nl=inner)
+
+
 def _pad_and_stack(config, members, lists, cutoff, skin, mult, extra):
     cell_cap = [nl.nl.cell_list_capacity or 0 for nl in lists]
     width = [nl.nl.max_occupancy for nl in lists]
@@ -268,6 +290,7 @@ def _pad_and_stack(config, members, lists, cutoff, skin, mult, extra):
         template = nb.allocate(config, members[t], cutoff=cutoff, skin=skin,
                                capacity_multiplier=mult, extra_capacity=more)
         extra = more
+    template = _shared_statics(config, template, mult, members[t].position.dtype)
     w = template.nl.max_occupancy
     pad_value = config.capacity
 
@@ -280,7 +303,7 @@ def _pad_and_stack(config, members, lists, cutoff, skin, mult, extra):
                                     error=nl.nl.error)
         return dataclasses.replace(template, nl=inner)
 
-    return stack([template if i == t else conform(nl) for i, nl in enumerate(lists)])
+    return stack([conform(nl) for nl in lists])
 
 
 # ---------------------------------------------------------------------- observe

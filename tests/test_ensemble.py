@@ -38,8 +38,11 @@ SCRIPT = textwrap.dedent(
 
     assert len(jax.devices()) == 4, jax.devices()
     CHUNK, EVERY, STEPS = 100, 20, 200
+    # A fixed cutoff (no cell list) so that every list of this file has the same
+    # static parts and equally wide lists share one compiled chunk.
     cfg = jc.Config(dim=2, box=(0.02, 0.02), dt=1e-4, capacity=16, drag="none",
-                    n_rounds=2, wall_rounds=1, projection_iterations=2)
+                    n_rounds=2, wall_rounds=1, projection_iterations=2,
+                    cutoff=5e-3, skin=2.5e-3)
     base = jc.Params.tio2(2, fluid_viscosity=0.0)
     grid = (np.stack(np.meshgrid(np.arange(4), np.arange(4)), -1).reshape(-1, 2)
             * 4e-3 + 4e-3)
@@ -77,16 +80,22 @@ SCRIPT = textwrap.dedent(
     result["sharded"] = out(sharded.run(params, states, STEPS))
     result["unsharded"] = out(single_dev.run(params, states, STEPS))
 
-    # 2. the reference: a Python loop of single runs with the batch's cutoff.
+    # 2. the reference: a Python loop of single runs (plain jit, no vmap, no mesh).
+    #    Each member's own list is a one-member allocation (same builder, so the
+    #    single run compiles once; test_allocate_* checks it lists jc.allocate's
+    #    pairs).
     step = jc.make_step(cfg)
     one = jax.jit(lambda p, s, n: simulate.rollout(step, p, s, n, STEPS, EVERY,
                                                    en.observe_counts,
                                                    checkpoint=False))
-    cutoff = en.allocate(cfg, states).cutoff
+
+    def own_list(s):
+        return en.member(en.allocate(cfg, en.stack([s])), 0)
+
     loop = []
     for i in range(3):
         s_i = en.member(states, i)
-        n_i = jc.allocate(cfg, s_i, cutoff=cutoff)
+        n_i = own_list(s_i)
         s, _, tot, rec = one(en.member(params, i), s_i, n_i)
         loop.append(dict(position=np.asarray(s.position).tolist(),
                          velocity=np.asarray(s.velocity).tolist(),
@@ -102,7 +111,7 @@ SCRIPT = textwrap.dedent(
     result["tight_width"] = int(np.shape(tight.idx)[-1])
     result["overflow"] = out(sharded.run(base, ostates, STEPS, nbrs=tight))
     s1 = en.member(ostates, 1)
-    s, _, tot, _ = one(base, s1, jc.allocate(cfg, s1, cutoff=tight.cutoff))
+    s, _, tot, _ = one(base, s1, own_list(s1))
     result["overflow_ref"] = dict(position=np.asarray(s.position).tolist(),
                                   collisions=int(tot.pair_collisions))
     try:
