@@ -273,7 +273,10 @@ def run(
                                 runner.observe)
             need = None
             if status & Status.CUTOFF_TOO_SMALL:
-                need = nb.required_cutoff(config, state) * 1.5
+                # The chunk-start state can under-estimate the travel (a particle
+                # at rest that then falls): grow at least geometrically.
+                need = max(nb.required_cutoff(config, state) * 1.5,
+                           2.0 * nbrs.cutoff)
             alloc = _Allocation.grown(config, state, nbrs, need)
             nbrs = alloc.make(config)
             continue  # repeat the chunk from its saved start
