@@ -14,6 +14,7 @@ walls, no periodic images).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -98,21 +99,31 @@ def allocate(
     if all_pairs:
         cutoff = diag * 1.001
         skin = 0.0
-    use_cells = (not all_pairs) and bool(np.all(box / (cutoff + skin) >= 3.0))
+    cells = np.floor(box / (cutoff + skin))
+    # Cells pay off for many particles; never build more cells than ~8 per slot.
+    use_cells = (not all_pairs and config.capacity > 256 and bool(np.all(cells >= 3))
+                 and float(np.prod(cells)) <= 8.0 * config.capacity + 64)
     mult = capacity_multiplier or config.neighbor_capacity_multiplier
+    fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
+                      str(state.position.dtype))
+    nl = fn.allocate(state.position, extra_capacity=extra_capacity)
+    return Neighbors(nl=nl, cutoff=cutoff, skin=skin, all_pairs=all_pairs)
+
+
+@functools.lru_cache(maxsize=64)
+def _neighbor_fn(box, cutoff, skin, mult, use_cells, dtype):
+    """One jax-md neighbour function per setting, so that re-allocating a list of the
+    same shape reuses its update function and does not recompile the step."""
     displacement, _ = space.free()
-    box_arg = jnp.asarray(box, dtype=state.position.dtype)
-    fn = partition.neighbor_list(
+    return partition.neighbor_list(
         displacement,
-        box_arg,
+        jnp.asarray(box, dtype=dtype),
         cutoff,
         dr_threshold=skin,
         capacity_multiplier=mult,
         disable_cell_list=not use_cells,
         format=partition.OrderedSparse,
     )
-    nl = fn.allocate(state.position, extra_capacity=extra_capacity)
-    return Neighbors(nl=nl, cutoff=cutoff, skin=skin, all_pairs=all_pairs)
 
 
 def grow(config: Config, state: ParticleState, nbrs: Neighbors,

@@ -137,7 +137,7 @@ class Params:
         for f in dataclasses.fields(self):
             a = np.asarray(getattr(self, f.name))
             if not np.all(np.isfinite(a)):
-                raise ConfigError(f"Params.{f.name}={a!r}: must be finite")
+                raise ConfigError(f"Params.{f.name}={a.tolist()!r}: must be finite")
         rules = {
             "restitution": (0.0, 1.0, "in [0, 1]"),
             "friction": (0.0, math.inf, ">= 0"),
@@ -150,7 +150,7 @@ class Params:
         for name, (lo, hi, text) in rules.items():
             a = np.asarray(getattr(self, name))
             if np.any(a < lo) or np.any(a > hi):
-                raise ConfigError(f"Params.{name}={a!r}: must be {text}")
+                raise ConfigError(f"Params.{name}={a.tolist()!r}: must be {text}")
         for name, unit in (
             ("contact_distance", "m"),
             ("youngs_modulus", "Pa"),
@@ -160,10 +160,10 @@ class Params:
         ):
             a = np.asarray(getattr(self, name))
             if np.any(a <= 0):
-                raise ConfigError(f"Params.{name}={a!r}: must be > 0 ({unit})")
+                raise ConfigError(f"Params.{name}={a.tolist()!r}: must be > 0 ({unit})")
         nu = np.asarray(self.poisson_ratio)
         if np.any(nu <= -1) or np.any(nu >= 0.5):
-            raise ConfigError(f"Params.poisson_ratio={nu!r}: must be in (-1, 0.5)")
+            raise ConfigError(f"Params.poisson_ratio={nu.tolist()!r}: must be in (-1, 0.5)")
 
 
 #: Rutile TiO2 in air at 20 C (PHYSICS.md 4.3); gravity and air current set per dim.

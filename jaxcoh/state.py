@@ -145,19 +145,19 @@ def validate_particles(config: Config, pos, rad, vel, spin, mass) -> None:
         bad = ~np.isfinite(a)
         if bad.any():
             i = int(np.argwhere(bad)[0][0])
-            raise ConfigError(f"{name} of particle {i} is not finite: {a[i]!r}")
+            raise ConfigError(f"{name} of particle {i} is not finite: {np.asarray(a[i]).tolist()!r}")
     if np.any(rad <= 0):
         i = int(np.argmax(rad <= 0))
-        raise ConfigError(f"radius of particle {i} is {rad[i]!r}; must be > 0 (m)")
+        raise ConfigError(f"radius of particle {i} is {float(rad[i])!r}; must be > 0 (m)")
     if np.any(mass <= 0):
         i = int(np.argmax(mass <= 0))
-        raise ConfigError(f"mass of particle {i} is {mass[i]!r}; must be > 0 (kg)")
+        raise ConfigError(f"mass of particle {i} is {float(mass[i])!r}; must be > 0 (kg)")
     too_big = 2 * rad[:, None] > box[None, :]
     if too_big.any():
         i, k = (int(v) for v in np.argwhere(too_big)[0])
         raise ConfigError(
-            f"particle {i} (radius {rad[i]!r} m) does not fit in the box: "
-            f"Config.box[{k}]={box[k]!r} m < its diameter"
+            f"particle {i} (radius {float(rad[i])!r} m) does not fit in the box: "
+            f"Config.box[{k}]={float(box[k])!r} m < its diameter"
         )
     lo = pos - rad[:, None]
     hi = pos + rad[:, None]
@@ -165,15 +165,15 @@ def validate_particles(config: Config, pos, rad, vel, spin, mass) -> None:
     if out.any():
         i, k = (int(v) for v in np.argwhere(out)[0])
         raise ConfigError(
-            f"particle {i} at position {pos[i].tolist()} with radius {rad[i]!r} lies "
-            f"outside the box [0, {box[k]!r}] on axis {k}"
+            f"particle {i} at position {pos[i].tolist()} with radius {float(rad[i])!r} lies "
+            f"outside the box [0, {float(box[k])!r}] on axis {k}"
         )
     i, j, gap = _worst_overlap(pos, rad)
     if i >= 0 and gap < -1e-9 * (rad[i] + rad[j]):
         raise ConfigError(
-            f"particles {i} and {j} overlap at the start by {-gap!r} m "
-            f"(centres {pos[i].tolist()} and {pos[j].tolist()}, radii {rad[i]!r}, "
-            f"{rad[j]!r}); place them at least r_i + r_j apart"
+            f"particles {i} and {j} overlap at the start by {float(-gap)!r} m "
+            f"(centres {pos[i].tolist()} and {pos[j].tolist()}, radii {float(rad[i])!r}, "
+            f"{float(rad[j])!r}); place them at least r_i + r_j apart"
         )
 
 

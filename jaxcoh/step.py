@@ -411,8 +411,10 @@ def make_step(config: Config):
             return collision_round(params, c, pi, pj, pvalid, state.time, True)
 
         c = jax.lax.fori_loop(0, config.n_rounds, body, c)
-        for _ in range(config.wall_rounds):
-            c = collision_round(params, c, pi, pj, pvalid, state.time, False)
+        c = jax.lax.fori_loop(
+            0, config.wall_rounds,
+            lambda _, c: collision_round(params, c, pi, pj, pvalid, state.time, False),
+            c)
 
         xf, vf = fluid.fly(c.x, c.v, c.lam, c.acc, dt - c.tp)
         xf = jnp.where(c.alive[:, None], xf, c.x)
@@ -488,11 +490,10 @@ def make_step(config: Config):
         in k sweeps (PHYSICS.md 7.5, resting contact). Returns (q, the change of q
         by the walls (n, dim), the normal impulse-rate magnitude of each pair).
         """
-        held = jnp.any(lo | hi, axis=-1)
         mi, mj = mass[pi], mass[pj]
-        wall_dq = jnp.zeros_like(q)
-        pair_fn = jnp.zeros_like(mi)
-        for _ in range(config.projection_iterations):
+
+        def sweep(_, carry):
+            q, wall_dq, pair_fn, held = carry
             lo_act = lo & (q < 0)
             hi_act = hi & (q > 0)
             dq = jnp.where(lo_act | hi_act, -q, 0.0)
@@ -510,6 +511,11 @@ def make_step(config: Config):
             pair_fn = pair_fn + jnp.where(act, press * scale, 0.0) * jnp.where(
                 hi_ & hj_, 0.0, mi * wi + jnp.where(hi_, mj, 0.0))
             held = held.at[pj].max(act & hi_).at[pi].max(act & hj_)
+            return q, wall_dq, pair_fn, held
+
+        carry = (q, jnp.zeros_like(q), jnp.zeros_like(mi), jnp.any(lo | hi, axis=-1))
+        q, wall_dq, pair_fn, _ = jax.lax.fori_loop(0, config.projection_iterations,
+                                                   sweep, carry)
         lo_act = lo & (q < 0)
         hi_act = hi & (q > 0)
         dq = jnp.where(lo_act | hi_act, -q, 0.0)
@@ -634,7 +640,8 @@ def make_step(config: Config):
         max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0),
                                jnp.max(rel_wall, initial=0.0))
         wi = (mass[pj] / (mass[pi] + mass[pj]))
-        for _ in range(config.projection_iterations):
+
+        def sweep(_, x):
             over, n, reach_ = pair_overlap(x)
             push = jnp.where(over > tol * reach_, over, 0.0)
             x = x.at[pi].add(-(push * wi)[:, None] * n)
@@ -642,7 +649,12 @@ def make_step(config: Config):
             lo = jnp.minimum(x - r, 0.0)
             hi = jnp.maximum(x + r - box, 0.0)
             fix = alive[:, None] & ((-lo > tol * r) | (hi > tol * r))
-            x = jnp.where(fix, x - lo - hi, x)
+            return jnp.where(fix, x - lo - hi, x)
+
+        x = jax.lax.cond(
+            n_over > 0,
+            lambda x: jax.lax.fori_loop(0, config.projection_iterations, sweep, x),
+            lambda x: x, x)
         return x, n_over.astype(jnp.int32), max_over
 
     return step

@@ -1,0 +1,60 @@
+"""Small helpers shared by the tests (not a test module)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+import jaxcoh as jc
+from jaxcoh.simulate import rollout
+
+
+def no_fluid(dim=2, gravity=True, **kw):
+    """Params with the fluid switched off (vacuum), optional gravity."""
+    g = np.zeros(dim)
+    if gravity:
+        g[1] = -9.81
+    base = dict(fluid_viscosity=0.0, fluid_density=0.0, friction=0.0, gravity=g)
+    base.update(kw)
+    return jc.Params.tio2(dim=dim, **base)
+
+
+def ballistic_config(dim=2, box=None, dt=1e-3, capacity=1, **kw):
+    box = box or (2.0,) * dim
+    base = dict(drag="none", cohesion="none", criterion="none")
+    base.update(kw)
+    return jc.Config(dim=dim, box=box, dt=dt, capacity=capacity, **base)
+
+
+def make_rollout(config, params, state, n_steps, record_every=0, observe=None):
+    """jit-compiled ``f(params, state) -> (state, totals, records)``."""
+    nbrs = jc.allocate(config, state)
+    step = jc.make_step(config)
+
+    @jax.jit
+    def f(p, s):
+        s, _, tot, rec = rollout(step, p, s, nbrs, n_steps, record_every, observe)
+        return s, tot, rec
+
+    return f
+
+
+def with_arrays(state, position=None, velocity=None):
+    """Replace the first rows of position / velocity by (traced) arrays."""
+    pos = state.position
+    vel = state.velocity
+    if position is not None:
+        pos = pos.at[: position.shape[0]].set(position)
+    if velocity is not None:
+        vel = vel.at[: velocity.shape[0]].set(velocity)
+    return state.replace(position=pos, velocity=vel)
+
+
+def central_fd(f, x, h):
+    """Central finite differences of scalar f at x (numpy float64)."""
+    x = np.asarray(x, float)
+    g = np.zeros_like(x)
+    for k in range(x.size):
+        e = np.zeros_like(x)
+        e.flat[k] = h
+        g.flat[k] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * h)
+    return g
