@@ -68,14 +68,15 @@ def _median_time(fn, repeats: int) -> float:
     return statistics.median(times)
 
 
-def measure(b: int, n: int, steps: int, repeats: int, seq_members: int) -> dict:
+def measure(b: int, n: int, steps: int, repeats: int, seq_members: int,
+            vectorize: str = "auto") -> dict:
     config, params, state = case(n)
     states = en.stack([state(i) for i in range(b)])
     batch = en.sweep(params, restitution=np.linspace(0.5, 0.95, b))
     # A list sized to the pairs present (jaxcoh's default extra_capacity makes the
     # OrderedSparse list all-pairs: see docs/ensembles.md).
     nbrs = en.allocate(config, states, extra_capacity=1)
-    ens = en.Ensemble(config, chunk_steps=steps, record_every=0)
+    ens = en.Ensemble(config, chunk_steps=steps, record_every=0, vectorize=vectorize)
     index = np.minimum(np.arange(en.padded_size(b, ens.n_devices)), b - 1)
     p_dev, s_dev, n_dev = (en._shard(en._take(t, index), ens.mesh)
                            for t in (batch, states, nbrs))
@@ -104,6 +105,7 @@ def measure(b: int, n: int, steps: int, repeats: int, seq_members: int) -> dict:
                 ratio=psps_b / psps_s, steps=steps, seconds_batched=t_batched,
                 seconds_sequential=t_seq, sequential_timed=k,
                 compile_batched_s=compile_batched, pair_width=int(nbrs.idx.shape[-1]),
+                vectorize=ens.vectorize, n_devices=ens.n_devices,
                 status=[int(s) for s in status])
 
 
@@ -114,6 +116,8 @@ def main(argv=None) -> int:
     ap.add_argument("--x64", action="store_true", help="float64 (default float32)")
     ap.add_argument("--repeats", type=int, default=None)
     ap.add_argument("--seq-members", type=int, default=None)
+    ap.add_argument("--vectorize", default="auto", choices=("auto", "vmap", "map"),
+                    help="members per device: vmap, lax.map, or auto (map on CPU)")
     args = ap.parse_args(argv)
     if args.x64:
         jax.config.update("jax_enable_x64", True)
@@ -128,7 +132,7 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     for n, bs, steps in sweep:
         for b in bs:
-            c = measure(b, n, steps, repeats, seq)
+            c = measure(b, n, steps, repeats, seq, args.vectorize)
             cases.append(c)
             if not args.json:
                 print(f"N={n:5d} B={b:4d}  batched {c['psps_batched']:.3e} psps  "

@@ -392,11 +392,17 @@ class Ensemble:
       mesh: a 1-D mesh with axis ``"batch"``; default :func:`make_mesh` over
         ``devices``.
       devices: devices for the default mesh (default: all of them).
+      vectorize: how each device advances its members: ``"vmap"`` (one vectorised
+        program: fastest where the device has parallel width to spare, e.g. a GPU),
+        ``"map"`` (``lax.map``: the members one after another inside one compiled
+        loop; under ``vmap`` the neighbour list's rebuild-if-needed ``cond``
+        becomes a rebuild every step, which a CPU pays for) or ``"auto"`` (``"map"``
+        on CPU, ``"vmap"`` elsewhere). Results are the same either way.
     """
 
     def __init__(self, config: Config, chunk_steps: int = 100, record_every: int = 10,
                  observe: Callable | None = None, mesh: Mesh | None = None,
-                 devices: Sequence | None = None):
+                 devices: Sequence | None = None, vectorize: str = "auto"):
         if record_every and chunk_steps % record_every:
             raise ValueError(
                 f"chunk_steps={chunk_steps} must be a multiple of record_every="
@@ -407,6 +413,13 @@ class Ensemble:
         if self.mesh.axis_names != (AXIS,):
             raise ValueError(
                 f"mesh axes {self.mesh.axis_names}: need a 1-D mesh with axis {AXIS!r}")
+        if vectorize not in ("auto", "vmap", "map"):
+            raise ValueError(
+                f"vectorize={vectorize!r} is not one of ('auto', 'vmap', 'map')")
+        if vectorize == "auto":
+            platform = self.mesh.devices.flat[0].platform
+            vectorize = "map" if platform == "cpu" else "vmap"
+        self.vectorize = vectorize
         self.chunk_steps = chunk_steps
         self.record_every = record_every
         self.observe = observe or observe_counts
@@ -425,10 +438,16 @@ class Ensemble:
             return simulate.rollout(step, p, s, n, chunk, every, observe,
                                     checkpoint=False)
 
+        if self.vectorize == "vmap":
+            members = jax.vmap(one)
+        else:
+            def members(p, s, n):
+                return jax.lax.map(lambda args: one(*args), (p, s, n))
+
         spec = PartitionSpec(AXIS)
         # No collectives: each device advances its own members. check_vma=False
         # because the step's loop carries start from constants (unvarying).
-        local = jax.shard_map(jax.vmap(one), mesh=self.mesh, in_specs=(spec,) * 3,
+        local = jax.shard_map(members, mesh=self.mesh, in_specs=(spec,) * 3,
                               out_specs=spec, check_vma=False)
         self._chunk = jax.jit(local)
 
@@ -599,6 +618,7 @@ def run(
     observe: Callable | None = None,
     mesh: Mesh | None = None,
     devices: Sequence | None = None,
+    vectorize: str = "auto",
     ensemble: Ensemble | None = None,
     **kwargs,
 ) -> EnsembleResult:
@@ -618,8 +638,9 @@ def run(
         :func:`replicate`).
       n_steps: steps per member (rounded up to whole chunks).
       nbrs: batched list from :func:`allocate`; allocated when None.
-      chunk_steps, record_every, observe, mesh, devices: see :class:`Ensemble`.
-      ensemble: reuse a compiled :class:`Ensemble` (ignores the five above).
+      chunk_steps, record_every, observe, mesh, devices, vectorize: see
+        :class:`Ensemble`.
+      ensemble: reuse a compiled :class:`Ensemble` (ignores the six above).
       **kwargs: ``max_reallocations``, ``validate``, ``capacity_multiplier``,
         ``extra_capacity``, ``progress`` of :meth:`Ensemble.run`.
 
@@ -637,7 +658,7 @@ def run(
       >>> count_statistics(res.frames, "n_bodies")["mean"]
     """
     ensemble = ensemble or Ensemble(config, chunk_steps, record_every, observe, mesh,
-                                    devices)
+                                    devices, vectorize)
     return ensemble.run(params, state, n_steps, nbrs=nbrs, **kwargs)
 
 

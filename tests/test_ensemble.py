@@ -75,10 +75,13 @@ SCRIPT = textwrap.dedent(
     # 1. three members (uneven on 4 devices) differing in params, state and seed.
     states = en.stack([shaken(i, 0.3) for i in range(3)])
     params = en.sweep(base, restitution=[0.5, 0.7, 0.95], friction=[0.1, 0.3, 0.5])
-    sharded = en.Ensemble(cfg, CHUNK, EVERY)
-    single_dev = en.Ensemble(cfg, CHUNK, EVERY, devices=jax.devices()[:1])
+    sharded = en.Ensemble(cfg, CHUNK, EVERY, vectorize="vmap")
+    single_dev = en.Ensemble(cfg, CHUNK, EVERY, devices=jax.devices()[:1],
+                             vectorize="vmap")
     result["sharded"] = out(sharded.run(params, states, STEPS))
     result["unsharded"] = out(single_dev.run(params, states, STEPS))
+    by_map = en.Ensemble(cfg, CHUNK, EVERY, vectorize="map")
+    result["sharded_map"] = out(by_map.run(params, states, STEPS))
 
     # 2. the reference: a Python loop of single runs (plain jit, no vmap, no mesh).
     #    Each member's own list is a one-member allocation (same builder, so the
@@ -164,6 +167,12 @@ def test_sharded_equals_unsharded(multi):
     assert sh["frames_collisions"] == un["frames_collisions"]
 
 
+def test_lax_map_members_equal_vmapped_members(multi):
+    vm, mp = multi["sharded"], multi["sharded_map"]
+    _assert_same(vm, mp)
+    assert vm["frames_collisions"] == mp["frames_collisions"]
+
+
 def test_ensemble_equals_loop_of_single_runs(multi):
     sh, loop = multi["sharded"], multi["loop"]
     # The members really differ (a mix-up of members would be seen)...
@@ -242,6 +251,9 @@ def test_padded_size(size, n_dev, want):
     assert en.padded_size(size, n_dev) == want
 
 
+# jax-md's prune_neighbor_list_sparse scatters int64 into int32 under x64 (a jax-md
+# FutureWarning, reported to the core; not this module's doing).
+@pytest.mark.filterwarnings("ignore:scatter inputs have incompatible types")
 def test_allocate_pads_members_to_a_shared_width():
     cfg = jc.Config(dim=2, box=(0.02, 0.02), dt=1e-4, capacity=8, drag="none")
     p = jc.Params.tio2(2, fluid_viscosity=0.0)
