@@ -118,6 +118,10 @@ def main(argv=None) -> int:
     ap.add_argument("--seq-members", type=int, default=None)
     ap.add_argument("--vectorize", default="auto", choices=("auto", "vmap", "map"),
                     help="members per device: vmap, lax.map, or auto (map on CPU)")
+    ap.add_argument("--n", type=int, nargs="*", default=None,
+                    help="only these N (e.g. --n 100)")
+    ap.add_argument("--b", type=int, nargs="*", default=None,
+                    help="only these B (e.g. --b 1 16)")
     args = ap.parse_args(argv)
     if args.x64:
         jax.config.update("jax_enable_x64", True)
@@ -128,16 +132,21 @@ def main(argv=None) -> int:
         bs = [1, 2, 4, 8, 16, 32, 64, 128, 256]
         sweep = [(100, bs, 100), (1000, bs, 50)]
         repeats, seq = args.repeats or 5, args.seq_members or 16
+    if args.n:
+        sweep = [row for row in sweep if row[0] in args.n]
+    if args.b:
+        sweep = [(n, args.b, steps) for n, _, steps in sweep]
     cases = []
     start = time.perf_counter()
     for n, bs, steps in sweep:
         for b in bs:
             c = measure(b, n, steps, repeats, seq, args.vectorize)
             cases.append(c)
-            if not args.json:
-                print(f"N={n:5d} B={b:4d}  batched {c['psps_batched']:.3e} psps  "
-                      f"sequential {c['psps_sequential']:.3e} psps  "
-                      f"ratio {c['ratio']:.2f}", file=sys.stderr, flush=True)
+            # Progress on stderr (also with --json), so a cut-short sweep reports.
+            print(f"N={n:5d} B={b:4d}  batched {c['psps_batched']:.3e} psps  "
+                  f"sequential {c['psps_sequential']:.3e} psps  "
+                  f"ratio {c['ratio']:.2f} ({c['vectorize']})", file=sys.stderr,
+                  flush=True)
     out = dict(
         cases=cases,
         devices=[str(d) for d in jax.devices()],
