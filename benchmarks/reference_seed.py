@@ -52,7 +52,10 @@ Choices the paper leaves open (documented, not hidden):
   ``J_c > 0 and J_c >= e m* v_n``).
 * J_c uses v_n clamped to >= ``V_MIN`` (1e-9 m/s), see PHYSICS.md Sec. 4.2.
 
-Run ``python -m benchmarks.reference_seed`` (from the repository root) for a tiny demo.
+Run ``python benchmarks/reference_seed.py --demo`` for a tiny demo, and
+``python benchmarks/reference_seed.py --json [--quick]`` for the cost-per-step benchmark
+against jaxcoh on the same case (``{"cases": [{"N", "seed_s_per_step",
+"jaxcoh_s_per_step", "speedup"}], "exponent_seed", "exponent_jaxcoh"}``).
 """
 
 from __future__ import annotations
@@ -587,5 +590,139 @@ def _demo():
         print(f"time_per_step(N={n}, 3-D): {time_per_step(n, n_steps=2):.4f} s")
 
 
+# --------------------------------------------------------------------------------------
+# benchmark against jaxcoh (CLI)
+# --------------------------------------------------------------------------------------
+
+
+def seed_case(N, *, dim=3, diameter=1e-6, density=4230.0, volume_fraction=0.05,
+              speed=0.05, seed=0, fluid_viscosity=1.81e-5):
+    """The case ``time_per_step`` times: positions, velocities, radii, box, dt."""
+    rng = np.random.default_rng(seed)
+    pos, box = jittered_lattice(N, dim, diameter, volume_fraction, rng)
+    vel = rng.normal(0.0, speed, size=(N, dim))
+    rad = np.full(N, 0.5 * diameter)
+    dt = 0.2 * density * diameter**2 / (18.0 * fluid_viscosity)
+    return pos, vel, rad, box, dt
+
+
+def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
+    """Seconds per jaxcoh step on the same particles, box and dt as ``time_per_step``.
+
+    Stokes drag (the seed's f(Re) = 1), gravity, cohesion; a jitted ``lax.scan`` of k
+    steps, median of ``repeats`` calls after compilation. Returns (s/step, compile s).
+    """
+    import statistics
+
+    import jax
+
+    import jaxcoh as jc
+    from jaxcoh import simulate
+
+    pos, vel, rad, box, dt = seed_case(N, dim=dim, seed=seed, **case_kw)
+    config = jc.Config(dim=dim, box=(box,) * dim, dt=dt, capacity=N, drag="stokes")
+    params = jc.Params.tio2(dim)
+    state = jc.init_state(config, params, pos, rad, velocity=vel)
+    # extra_capacity=1: jax-md multiplies it by N for sparse lists; jaxcoh's default
+    # (capacity) would allocate all N(N-1)/2 pairs (see benchmarks/README.md, bugs)
+    nbrs = jc.allocate(config, state, extra_capacity=1)
+    step = jc.make_step(config)
+    k = k or int(max(4, min(100, 2e5 // N)))
+
+    @jax.jit
+    def run(params, state, nbrs):
+        return simulate.rollout(step, params, state, nbrs, k, checkpoint=False)[:3]
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(run(params, state, nbrs))
+    compile_s = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(run(params, state, nbrs))
+        times.append((time.perf_counter() - t0) / k)
+    return statistics.median(times), compile_s
+
+
+def _slope(ns, ts):
+    """Least-squares slope of log t against log N."""
+    return float(np.polyfit(np.log(np.asarray(ns, float)), np.log(np.asarray(ts)), 1)[0])
+
+
+def benchmark(quick=False, scaling=None, repeats=3, log=print):
+    """Cost per step of the seed loop and of jaxcoh on the same 3-D case.
+
+    Both sides are measured directly (no extrapolation): the seed loop for 1 step at
+    N >= 1000 and 2 below, jaxcoh as the median of ``repeats`` k-step scans.
+    ``scaling``: extra jaxcoh-only sizes for its exponent (full mode: 1e3 .. 1e6).
+    """
+    sizes = [100, 200, 500, 1000, 2000] if quick else [100, 200, 500, 1000, 2000, 5000]
+    if scaling is None:
+        scaling = [] if quick else [1000, 10_000, 100_000, 1_000_000]
+    cases = []
+    for n in sizes:
+        t_jc, comp = jaxcoh_time_per_step(n, repeats=repeats)
+        t_seed = time_per_step(n, n_steps=2 if n < 1000 else 1)
+        cases.append(dict(N=n, seed_s_per_step=t_seed, jaxcoh_s_per_step=t_jc,
+                          speedup=t_seed / t_jc, seed_steps_timed=2 if n < 1000 else 1,
+                          jaxcoh_compile_s=comp))
+        log(f"N={n}: seed {t_seed:.4g} s/step, jaxcoh {t_jc:.4g} s/step, "
+            f"speed-up {t_seed / t_jc:.4g}")
+    ns = [c["N"] for c in cases]
+    out = dict(
+        cases=cases,
+        exponent_seed=_slope(ns, [c["seed_s_per_step"] for c in cases]),
+        exponent_jaxcoh=_slope(ns, [c["jaxcoh_s_per_step"] for c in cases]),
+        exponent_range=[min(ns), max(ns)],
+        case="3-D, 1 um TiO2, 5 % volume fraction, rms 0.05 m/s, dt = 0.2 tau_p "
+             "(2.6 us), Stokes drag, gravity, cohesion; seed: float64 NumPy loop; "
+             "jaxcoh: JAX default float (see 'float')",
+    )
+    if scaling:
+        rows = []
+        for n in scaling:
+            t_jc, comp = jaxcoh_time_per_step(n, repeats=repeats,
+                                              k=int(max(2, min(100, 2e5 // n))))
+            rows.append(dict(N=n, jaxcoh_s_per_step=t_jc, jaxcoh_compile_s=comp))
+            log(f"jaxcoh scaling N={n}: {t_jc:.4g} s/step")
+        out["jaxcoh_scaling"] = rows
+        out["exponent_jaxcoh_1e3_1e6"] = _slope([r["N"] for r in rows],
+                                                [r["jaxcoh_s_per_step"] for r in rows])
+    return out
+
+
+def main(argv=None):
+    import argparse
+    import json
+    import sys
+
+    p = argparse.ArgumentParser(description="seed algorithm vs jaxcoh: cost per step")
+    p.add_argument("--quick", action="store_true", help="N <= 2000 (< 2 min)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--demo", action="store_true", help="the small physics demo")
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args(argv)
+    if args.demo:
+        _demo()
+        return None
+    import jax
+
+    def log(msg):
+        print(msg, file=sys.stderr if args.json else sys.stdout, flush=True)
+
+    t0 = time.perf_counter()
+    out = benchmark(quick=args.quick, repeats=args.repeats, log=log)
+    out["float"] = "float64" if jax.config.jax_enable_x64 else "float32"
+    out["quick"] = args.quick
+    out["wall_s"] = time.perf_counter() - t0
+    if args.json:
+        print(json.dumps(out))
+    return out
+
+
 if __name__ == "__main__":
-    _demo()
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    main()

@@ -1,0 +1,170 @@
+"""Run every benchmark with --json, save benchmarks/results/*.json, draw the plots.
+
+Usage (from the repository root; ``make bench`` runs the first form)::
+
+  python benchmarks/run_all.py              # full sizes (long on a CPU)
+  python benchmarks/run_all.py --quick      # every script in --quick mode
+  python benchmarks/run_all.py --plots-only # redraw PNGs from the saved JSON
+  python benchmarks/run_all.py --only throughput,roofline
+
+Each script runs in its own process (so JAX settings and memory do not leak between
+them); a script that fails or is missing is reported and skipped, the others still
+run. The plots (log-log cost against N) go to ``benchmarks/results/*.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+RESULTS = os.path.join(HERE, "results")
+
+#: (name, script, extra args); gradient.py is optional (skipped when missing)
+SCRIPTS = [
+    ("throughput", "throughput.py", ["--profile"]),
+    ("reference_seed", "reference_seed.py", []),
+    ("vs_lammps", "vs_lammps.py", []),
+    ("roofline", "roofline.py", []),
+    ("ensemble", "ensemble.py", []),
+    ("gradient", "gradient.py", []),
+]
+
+
+def run_script(name, script, extra, quick, timeout):
+    path = os.path.join(HERE, script)
+    if not os.path.exists(path):
+        return dict(name=name, skipped=f"{script} missing")
+    cmd = [sys.executable, path, "--json"] + (["--quick"] if quick else []) + extra
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True,
+                              timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return dict(name=name, error=f"timed out after {timeout} s")
+    wall = time.perf_counter() - t0
+    if proc.returncode != 0:
+        return dict(name=name, error=f"exit {proc.returncode}",
+                    stderr=proc.stderr[-2000:])
+    lines = [ln for ln in proc.stdout.splitlines() if ln.strip().startswith("{")]
+    if not lines:
+        return dict(name=name, error="no JSON object on stdout",
+                    stdout=proc.stdout[-2000:])
+    data = json.loads(lines[-1])
+    data.setdefault("wall_s", wall)
+    with open(os.path.join(RESULTS, f"{name}.json"), "w") as fh:
+        json.dump(data, fh, indent=1)
+    return dict(name=name, ok=True, wall_s=wall)
+
+
+def _load(name):
+    path = os.path.join(RESULTS, f"{name}.json")
+    if not os.path.exists(path):
+        return None
+    with open(path) as fh:
+        return json.load(fh)
+
+
+def plots():
+    """Log-log plots of cost against N from whatever results exist."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    made = []
+    tp = _load("throughput")
+    if tp and tp.get("cases"):
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        for dim, mark in ((2, "o"), (3, "s")):
+            rows = sorted((c for c in tp["cases"] if c["dim"] == dim),
+                          key=lambda c: c["N"])
+            if not rows:
+                continue
+            n = [c["N"] for c in rows]
+            ax.loglog(n, [c["jaxcoh_s_per_step"] for c in rows], mark + "-",
+                      label=f"jaxcoh {dim}-D")
+            ax.loglog(n, [c["jaxmd_s_per_step"] for c in rows], mark + "--",
+                      label=f"jax-md soft sphere {dim}-D")
+        ax.set_xlabel("N particles")
+        ax.set_ylabel("wall s per step")
+        ax.set_title("Step cost, same neighbour list")
+        ax.legend(fontsize=8)
+        ax.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(RESULTS, "throughput.png"), dpi=120)
+        plt.close(fig)
+        made.append("throughput.png")
+    rs = _load("reference_seed")
+    if rs and rs.get("cases"):
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        n = [c["N"] for c in rs["cases"]]
+        ax.loglog(n, [c["seed_s_per_step"] for c in rs["cases"]], "o-",
+                  label=f"seed loop (NumPy), slope {rs['exponent_seed']:.2f}")
+        ax.loglog(n, [c["jaxcoh_s_per_step"] for c in rs["cases"]], "s-",
+                  label=f"jaxcoh, slope {rs['exponent_jaxcoh']:.2f}")
+        if rs.get("jaxcoh_scaling"):
+            sc = rs["jaxcoh_scaling"]
+            ax.loglog([r["N"] for r in sc], [r["jaxcoh_s_per_step"] for r in sc],
+                      "s:", label="jaxcoh 1e3..1e6, slope "
+                      f"{rs['exponent_jaxcoh_1e3_1e6']:.2f}")
+        ax.set_xlabel("N particles")
+        ax.set_ylabel("wall s per step")
+        ax.set_title("Seed algorithm vs jaxcoh (3-D, same dt)")
+        ax.legend(fontsize=8)
+        ax.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(RESULTS, "reference_seed.png"), dpi=120)
+        plt.close(fig)
+        made.append("reference_seed.png")
+    vl = _load("vs_lammps")
+    if vl and vl.get("cases"):
+        fig, ax = plt.subplots(figsize=(5.5, 4))
+        n = [c["N"] for c in vl["cases"]]
+        ax.loglog(n, [1.0 / c["jaxcoh_sim_s_per_wall_s"] for c in vl["cases"]], "s-",
+                  label=f"jaxcoh (dt = {vl['cases'][0]['jaxcoh_dt']:.1e} s)")
+        ax.loglog(n, [1.0 / c["lammps_sim_s_per_wall_s"] for c in vl["cases"]], "o-",
+                  label=f"LAMMPS JKR (dt = {vl['cases'][0]['lammps_dt']:.1e} s)")
+        ax.set_xlabel("N particles")
+        ax.set_ylabel("wall s per simulated s")
+        ax.set_title("Cohesive TiO2 box, each code at its dt")
+        ax.legend(fontsize=8)
+        ax.grid(True, which="both", alpha=0.3)
+        fig.tight_layout()
+        fig.savefig(os.path.join(RESULTS, "vs_lammps.png"), dpi=120)
+        plt.close(fig)
+        made.append("vs_lammps.png")
+    return made
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--plots-only", action="store_true")
+    p.add_argument("--only", default=None, help="comma list of benchmark names")
+    p.add_argument("--timeout", type=float, default=7200.0, help="per script, s")
+    args = p.parse_args(argv)
+    os.makedirs(RESULTS, exist_ok=True)
+    summary = []
+    if not args.plots_only:
+        only = set(args.only.split(",")) if args.only else None
+        for name, script, extra in SCRIPTS:
+            if only and name not in only:
+                continue
+            print(f"[bench] {name} ...", flush=True)
+            res = run_script(name, script, extra, args.quick, args.timeout)
+            print(f"[bench] {name}: {res}", flush=True)
+            summary.append(res)
+    made = plots()
+    print(f"[bench] plots: {made}", flush=True)
+    failed = [r for r in summary if r.get("error")]
+    return 1 if failed else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

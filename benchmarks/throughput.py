@@ -1,0 +1,343 @@
+"""Step throughput: the jaxcoh step next to jax-md's own soft-sphere NVE step.
+
+Both codes advance the *same* particles (TiO2-like 1 um spheres on a jittered lattice,
+Gaussian velocities) in the *same* box over the *same* jax-md ``OrderedSparse``
+neighbour list (the list jaxcoh allocates: same cutoff, skin, buffer and cell-list
+choice; the soft-sphere step updates that very list object inside its scan). Each
+side is a jitted ``lax.scan`` of ``k`` steps, timed after compilation with
+``block_until_ready``; the figure is the median of ``--repeats`` calls, the two sides
+interleaved in one process so that machine load hits both alike.
+
+* jaxcoh: ``jc.make_step`` (Stokes drag, gravity, cohesion, TOI rounds, resting-contact
+  solvers), ``jaxcoh.simulate.rollout(..., checkpoint=False)``.
+* jax-md: ``energy.soft_sphere_neighbor_list`` (sigma = diameter, alpha = 2, epsilon set
+  so a contact lasts ~20 steps) + ``simulate.nve`` (velocity Verlet), masses of the
+  particles. Free space (``space.free``), as jaxcoh's walled box.
+
+Usage::
+
+  python benchmarks/throughput.py --json            # N = 1e3, 1e4, 1e5 in 2-D and 3-D
+  python benchmarks/throughput.py --json --quick    # N <= 1e4
+  python benchmarks/throughput.py --json --profile  # also the cost breakdown at N = 1e4
+
+Prints ``{"cases": [{"dim", "N", "jaxcoh_psps", "jaxmd_softsphere_psps", "ratio"}]}``
+(``ratio`` = jaxcoh / jax-md; psps = particle-steps per second) plus metadata.
+``--x64`` runs both sides in float64 (default float32).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+
+if "--x64" in sys.argv:
+    jax.config.update("jax_enable_x64", True)
+
+import jax.numpy as jnp  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxcoh as jc  # noqa: E402
+from jaxcoh import initial, simulate  # noqa: E402
+
+DIAMETER = 1e-6  # m
+SPEED = 0.1  # m/s rms per component
+FRACTION = {2: 0.10, 3: 0.05}  # area (2-D) / volume (3-D) fraction
+DT = 2e-7  # s: a step covers ~3.5 % of a diameter at the rms speed
+
+
+def machine_info():
+    cpu = "unknown"
+    try:
+        with open("/proc/cpuinfo") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    try:
+        load = os.getloadavg()
+    except OSError:
+        load = (float("nan"),) * 3
+    return dict(
+        cpu=cpu,
+        cores=os.cpu_count(),
+        loadavg=[round(x, 2) for x in load],
+        backend=jax.default_backend(),
+        devices=[str(d) for d in jax.devices()],
+        jax=jax.__version__,
+        python=platform.python_version(),
+        float=("float64" if jax.config.jax_enable_x64 else "float32"),
+    )
+
+
+def box_side(dim, n, fraction=None, diameter=DIAMETER):
+    fraction = fraction or FRACTION[dim]
+    vol = math.pi / 6 * diameter**3 if dim == 3 else math.pi / 4 * diameter**2
+    return (n * vol / fraction) ** (1.0 / dim)
+
+
+def make_case(dim, n, *, dt=DT, fraction=None, speed=SPEED, seed=0, **config_kw):
+    """(config, params, state, nbrs) of N 1 um TiO2 spheres in a closed box in air."""
+    side = box_side(dim, n, fraction)
+    kw = dict(drag="stokes")
+    kw.update(config_kw)
+    config = jc.Config(dim=dim, box=(side,) * dim, dt=dt, capacity=n, **kw)
+    params = jc.Params.tio2(dim)
+    rng = np.random.default_rng(seed)
+    radius = initial.monodisperse(n, DIAMETER)
+    pos = initial.place(radius, config.box, rng)
+    vel = rng.normal(0.0, speed, (n, dim))
+    state = jc.init_state(config, params, pos, radius, velocity=vel, seed=seed)
+    nbrs = allocate(config, state)
+    return config, params, state, nbrs
+
+
+def allocate(config, state, **kw):
+    """``jc.allocate`` with a per-particle extra buffer of 1 pair.
+
+    jax-md multiplies ``extra_capacity`` by N for sparse formats, so jaxcoh's default
+    (``extra_capacity = capacity``) allocates N^2 extra pairs, which is clamped to all
+    N(N-1)/2 pairs: an O(N^2) list (reported as a jaxcoh bug). ``extra_capacity=1``
+    gives N spare slots, the buffer a user would want.
+    """
+    return jc.allocate(config, state, extra_capacity=1, **kw)
+
+
+def jaxcoh_runner(config, params, state, nbrs, k):
+    """A jitted k-step rollout; returns a thunk that runs it once and blocks."""
+    step = jc.make_step(config)
+
+    @jax.jit
+    def run(params, state, nbrs):
+        s, n, tot, _ = simulate.rollout(step, params, state, nbrs, k, checkpoint=False)
+        return s, n, tot
+
+    def go():
+        out = run(params, state, nbrs)
+        jax.block_until_ready(out)
+        return out
+
+    return go
+
+
+def jaxmd_runner(config, params, state, nbrs, k, dt=None):
+    """jax-md soft-sphere NVE over the same particles and the same neighbour list."""
+    from jax_md import energy, simulate as md_sim, space
+
+    dt = dt or config.dt
+    displacement, shift = space.free()
+    sigma = 2.0 * float(np.asarray(state.radius)[0])
+    m = float(np.asarray(state.mass)[0])
+    # harmonic soft sphere: k_spring = eps / sigma^2; contact time pi sqrt(m*/k) = 20 dt
+    k_spring = 0.5 * m * (math.pi / (20.0 * dt)) ** 2
+    eps = k_spring * sigma**2
+    _, energy_fn = energy.soft_sphere_neighbor_list(
+        displacement, jnp.asarray(config.box), sigma=sigma, epsilon=eps, alpha=2.0,
+        format=nbrs.nl.format)
+    init_fn, apply_fn = md_sim.nve(energy_fn, shift, dt)
+    mass = jnp.asarray(state.mass)
+    md_state = init_fn(jax.random.PRNGKey(0), state.position, 0.0, mass=mass,
+                       momenta=mass[:, None] * state.velocity, neighbor=nbrs.nl)
+
+    @jax.jit
+    def run(md_state, nl):
+        def body(carry, _):
+            s, nl = carry
+            nl = nl.update(s.position)
+            s = apply_fn(s, neighbor=nl)
+            return (s, nl), None
+
+        (s, nl), _ = jax.lax.scan(body, (md_state, nl), None, length=k)
+        return s, nl
+
+    def go():
+        out = run(md_state, nbrs.nl)
+        jax.block_until_ready(out)
+        return out
+
+    return go
+
+
+def timed(fn):
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def side_by_side(runners, repeats):
+    """Compile each runner, then time them interleaved; returns medians (s) and all."""
+    compile_s = [timed(r) for r in runners]
+    times = [[] for _ in runners]
+    for _ in range(repeats):
+        for i, r in enumerate(runners):
+            times[i].append(timed(r))
+    return [statistics.median(t) for t in times], times, compile_s
+
+
+def steps_for(n, quick):
+    """Steps per timed call: enough work per call to swamp dispatch overhead."""
+    target = 3e5 if quick else 1e6  # particle-steps per call
+    return int(max(5, min(200, target // n)))
+
+
+def measure_case(dim, n, quick, repeats):
+    config, params, state, nbrs = make_case(dim, n)
+    k = steps_for(n, quick)
+    rc = jaxcoh_runner(config, params, state, nbrs, k)
+    rm = jaxmd_runner(config, params, state, nbrs, k)
+    (tc, tm), all_t, comp = side_by_side([rc, rm], repeats)
+    _, _, tot = rc()
+    return dict(
+        dim=dim, N=n,
+        jaxcoh_psps=n * k / tc,
+        jaxmd_softsphere_psps=n * k / tm,
+        ratio=tm / tc,
+        steps_per_call=k, repeats=repeats,
+        jaxcoh_s_per_step=tc / k, jaxmd_s_per_step=tm / k,
+        jaxcoh_times=all_t[0], jaxmd_times=all_t[1],
+        compile_s=dict(jaxcoh=comp[0], jaxmd=comp[1]),
+        neighbor_cutoff=nbrs.cutoff, neighbor_skin=nbrs.skin,
+        neighbor_buffer=int(nbrs.idx.shape[1]), pair_capacity=config.pairs,
+        candidates_max=int(tot.candidates), pair_collisions=int(tot.pair_collisions),
+        wall_collisions=int(tot.wall_collisions), merges=int(tot.merges),
+        status=int(tot.status),
+    )
+
+
+def profile(dim, n, quick, repeats):
+    """Cost of the jaxcoh step under variants, each timed next to the baseline step."""
+    base_cfg, params, state, nbrs = make_case(dim, n)
+    k = steps_for(n, quick)
+    variants = {
+        "baseline": dict(),
+        "n_rounds=1": dict(n_rounds=1),
+        "n_rounds=8": dict(n_rounds=8),
+        "wall_rounds=0": dict(wall_rounds=0),
+        "pair_capacity=2%N": dict(pair_capacity=max(64, n // 50)),
+        "pair_capacity=N": dict(pair_capacity=n),
+        "projection_iterations=2": dict(projection_iterations=2),
+        "drag=none": dict(drag="none"),
+    }
+    rows = []
+    md = jaxmd_runner(base_cfg, params, state, nbrs, k)
+    for name, kw in variants.items():
+        cfg = base_cfg.replace(**kw)
+        st = state
+        runner = jaxcoh_runner(cfg, params, st, nbrs, k)
+        (t, tm), _, _ = side_by_side([runner, md], repeats)
+        _, _, tot = runner()
+        rows.append(dict(variant=name, s_per_step=t / k, jaxmd_s_per_step=tm / k,
+                         ratio=tm / t, candidates_max=int(tot.candidates),
+                         pair_capacity=cfg.pairs, status=int(tot.status)))
+    # dilute: no resting contacts, almost no candidates (the same N, 100x the volume)
+    cfg_d, p_d, s_d, n_d = make_case(dim, n, fraction=FRACTION[dim] / 100.0)
+    runner = jaxcoh_runner(cfg_d, p_d, s_d, n_d, k)
+    md_d = jaxmd_runner(cfg_d, p_d, s_d, n_d, k)
+    (t, tm), _, _ = side_by_side([runner, md_d], repeats)
+    _, _, tot = runner()
+    rows.append(dict(variant="dilute (fraction/100)", s_per_step=t / k,
+                     jaxmd_s_per_step=tm / k, ratio=tm / t,
+                     candidates_max=int(tot.candidates), pair_capacity=cfg_d.pairs,
+                     status=int(tot.status)))
+    # the pieces of one step on their own (same particles, same list)
+    rows.extend(_pieces(base_cfg, params, state, nbrs, k, repeats))
+    return dict(dim=dim, N=n, steps_per_call=k, rows=rows)
+
+
+def _pieces(config, params, state, nbrs, k, repeats):
+    """The neighbour update alone, and the candidate pass alone (a k-step scan each)."""
+    from jaxcoh import contact
+
+    n_pairs = config.pairs
+    dt = config.dt
+
+    @jax.jit
+    def nl_only(x, nl):
+        def body(nl, i):
+            return nl.update(x + 1e-12 * i), None
+        nl, _ = jax.lax.scan(body, nl, jnp.arange(k, dtype=x.dtype))
+        return nl
+
+    @jax.jit
+    def pass_only(x, v, r, nl):
+        def body(acc, i):
+            xs = x + 1e-12 * i
+            ii, jj = nl.idx[0], nl.idx[1]
+            ok = (ii < config.capacity) & (jj < config.capacity)
+            ii = jnp.where(ok, ii, 0)
+            jj = jnp.where(ok, jj, 0)
+            reach = 2.0 * contact.safe_norm(v) * dt
+            gap = contact.safe_norm(xs[jj] - xs[ii]) - r[ii] - r[jj]
+            near = ok & (gap <= reach[ii] + reach[jj])
+            (sel,) = jnp.nonzero(near, size=n_pairs, fill_value=0)
+            return acc + jnp.sum(sel), None
+        acc, _ = jax.lax.scan(body, jnp.zeros((), jnp.int32),
+                              jnp.arange(k, dtype=x.dtype))
+        return acc
+
+    def r1():
+        jax.block_until_ready(nl_only(state.position, nbrs.nl))
+
+    def r2():
+        jax.block_until_ready(pass_only(state.position, state.velocity, state.radius,
+                                        nbrs.nl))
+
+    (t1, t2), _, _ = side_by_side([r1, r2], repeats)
+    return [dict(variant="piece: neighbour update only", s_per_step=t1 / k),
+            dict(variant="piece: candidate pass + nonzero only", s_per_step=t2 / k)]
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="N <= 1e4 only (< 2 min)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--x64", action="store_true", help="float64 on both sides")
+    p.add_argument("--profile", action="store_true",
+                   help="also time step variants (rounds, pair buffer, dilute)")
+    p.add_argument("--repeats", type=int, default=None)
+    p.add_argument("--sizes", type=str, default=None, help="comma list of N")
+    p.add_argument("--dims", type=str, default="2,3")
+    args = p.parse_args(argv)
+    repeats = args.repeats or (3 if args.quick else 5)
+    sizes = ([int(float(s)) for s in args.sizes.split(",")] if args.sizes else
+             ([1000, 10_000] if args.quick else [1000, 10_000, 100_000]))
+    dims = [int(d) for d in args.dims.split(",")]
+    t0 = time.perf_counter()
+    cases = []
+    for dim in dims:
+        for n in sizes:
+            row = measure_case(dim, n, args.quick, repeats)
+            cases.append(row)
+            if not args.json:
+                print(f"dim={dim} N={n}: jaxcoh {row['jaxcoh_psps']:.3e} psps, "
+                      f"jax-md soft sphere {row['jaxmd_softsphere_psps']:.3e} psps, "
+                      f"ratio {row['ratio']:.3f}", flush=True)
+    out = dict(cases=cases, machine=machine_info(),
+               setup=dict(diameter=DIAMETER, speed_rms=SPEED, dt=DT,
+                          fraction=FRACTION, drag="stokes", gravity=True,
+                          repeats=repeats, quick=args.quick))
+    if args.profile:
+        out["profile"] = profile(2 if 2 in dims else dims[0], 10_000, args.quick,
+                                 repeats)
+        if not args.json:
+            for r in out["profile"]["rows"]:
+                print(r, flush=True)
+    out["wall_s"] = time.perf_counter() - t0
+    if args.json:
+        print(json.dumps(out, default=float))
+    return out
+
+
+if __name__ == "__main__":
+    main()

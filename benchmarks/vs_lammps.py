@@ -1,0 +1,314 @@
+"""jaxcoh vs LAMMPS granular JKR on the same cohesive TiO2 box, each at its own dt.
+
+The physical case (both codes): N 1-um TiO2 spheres (rho = 4230 kg/m^3, E = 230 GPa,
+nu = 0.27, mu_f = 0.3) on a jittered lattice at 5 % volume fraction in a closed cube,
+Gaussian velocities of rms 0.1 m/s per component, gravity -z, Stokes drag in still
+air, cohesion from A = 1.5e-19 J, D_c = 0.4 nm (LAMMPS: JKR with gamma = A/(24 pi D_c^2),
+see LAMMPS_NOTES.md), non-cohesive walls, e = 0.9.
+
+Time steps:
+* LAMMPS: 0.0158 t_c(1 m/s) = 3.6e-11 s, the dt scan of LAMMPS_NOTES.md (a) (1 %
+  restitution at v >= 0.1 m/s); ``--lammps-scan`` reruns that scan (minutes).
+* jaxcoh: the largest dt of a ladder whose results agree with a 10x smaller dt on
+  (1) binary head-on collisions (rebound ratio at 1 and 0.2 m/s within 1 %, stick at
+  0.05 m/s), (2) the settling velocity of a lone particle after 5 tau_p (1 %),
+  (3) the N = 1000 box over 50 us: pair collisions, merges (10 %: chaotic
+  trajectories, counts are statistical) and the mean vertical velocity at the end
+  (5 % of the Stokes settling speed g tau_p).
+
+Throughput: both timed after setup/compilation on the same start state (LAMMPS: the
+notes' ``run_box``, single process; jaxcoh: a jitted scan of k steps, median of
+repeats). ``ratio`` = jaxcoh / LAMMPS simulated seconds per wall second.
+
+Model check (one case): a head-on sticking test at 0.02 / 0.1 / 1 m/s in both codes,
+and a deposited bed (216 spheres falling at 0.03 m/s onto the floor): bed height and
+solid fraction. jaxcoh's bed runs with ``merge=False`` (stuck pairs stay two spheres,
+made perfectly inelastic in the normal direction) so that a bed, not one agglomerate,
+forms; its floor is a plain (non-cohesive) wall and its side walls are walls where
+LAMMPS is periodic: documented differences, see the README.
+
+Usage::
+
+  python benchmarks/vs_lammps.py --json          # N = 1e3, 1e4, 1e5
+  python benchmarks/vs_lammps.py --json --quick  # N = 1e3, 1e4; short runs
+
+Prints ``{"cases": [{"N", "lammps_dt", "jaxcoh_dt", "lammps_psps", "jaxcoh_psps",
+"lammps_sim_s_per_wall_s", "jaxcoh_sim_s_per_wall_s", "ratio"}], ...}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import statistics
+import sys
+import time
+
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jax  # noqa: E402
+import numpy as np  # noqa: E402
+
+import jaxcoh as jc  # noqa: E402
+from benchmarks import lammps_case as lc  # noqa: E402
+from benchmarks import throughput as tp  # noqa: E402
+from jaxcoh import initial, simulate  # noqa: E402
+
+R = 0.5 * lc.DIAMETER
+SPEED = 0.1
+
+
+def log(msg):
+    print(msg, file=sys.stderr, flush=True)
+
+
+def params3(**kw):
+    base = dict(gravity=np.array([0.0, 0.0, -lc.GRAVITY]))
+    base.update(kw)
+    return jc.Params.tio2(3, **base)
+
+
+def box_case(n, dt, seed=0, **config_kw):
+    side = (n * math.pi * lc.DIAMETER**3 / 6.0 / 0.05) ** (1.0 / 3.0)
+    kw = dict(drag="stokes")
+    kw.update(config_kw)
+    config = jc.Config(dim=3, box=(side,) * 3, dt=dt, capacity=n, **kw)
+    params = params3()
+    rng = np.random.default_rng(seed)
+    radius = initial.monodisperse(n, lc.DIAMETER)
+    pos = initial.place(radius, config.box, rng)
+    vel = rng.normal(0.0, SPEED, (n, 3))
+    state = jc.init_state(config, params, pos, radius, velocity=vel, seed=seed)
+    return config, params, state
+
+
+# ------------------------------------------------------------------ jaxcoh accuracy
+
+
+def _binary(dt, v):
+    """Head-on pair, no gravity, no drag: (rebound ratio, merged)."""
+    box = 20e-6
+    config = jc.Config(dim=3, box=(box,) * 3, dt=dt, capacity=2, drag="none")
+    params = params3(gravity=np.zeros(3))
+    gap = 0.3 * v * dt + 1e-9  # first touch inside the first step, off the grid
+    pos = np.array([[box / 2 - R - gap / 2, box / 2, box / 2],
+                    [box / 2 + R + gap / 2, box / 2, box / 2]])
+    vel = np.array([[v / 2, 0, 0], [-v / 2, 0, 0]])
+    state = jc.init_state(config, params, pos, R, velocity=vel)
+    n_steps = 4
+    res = simulate.run(config, params, state, n_steps, nbrs=tp.allocate(config, state),
+                       chunk_steps=n_steps, record_every=n_steps, progress=False)
+    s = res.state
+    alive = np.asarray(s.alive)
+    if alive.sum() < 2:
+        return 0.0, True
+    vx = np.asarray(s.velocity)[:, 0]
+    return float((vx[1] - vx[0]) / v), False
+
+
+def _settling(dt):
+    """A lone particle from rest under gravity + Stokes drag: vz after 5 tau_p."""
+    tau = lc.DENSITY * lc.DIAMETER**2 / (18 * lc.AIR_VISCOSITY)
+    config = jc.Config(dim=3, box=(20e-6, 20e-6, 200e-6), dt=dt, capacity=1,
+                       drag="stokes")
+    params = params3()
+    state = jc.init_state(config, params, np.array([[10e-6, 10e-6, 150e-6]]), R)
+    n = max(1, int(round(5 * tau / dt)))
+    res = simulate.run(config, params, state, n, nbrs=tp.allocate(config, state),
+                       chunk_steps=n, record_every=n, progress=False)
+    return float(np.asarray(res.state.velocity)[0, 2]), n * dt
+
+
+def _box_outcome(dt, n=1000, t_end=5e-5):
+    config, params, state = box_case(n, dt)
+    steps = max(1, int(round(t_end / dt)))
+    chunk = min(steps, 100)
+    steps = int(math.ceil(steps / chunk) * chunk)
+    res = simulate.run(config, params, state, steps, nbrs=tp.allocate(config, state),
+                       chunk_steps=chunk, record_every=chunk, progress=False)
+    s = res.state
+    alive = np.asarray(s.alive)
+    vz = float(np.mean(np.asarray(s.velocity)[alive, 2]))
+    return dict(pair_collisions=int(res.totals.pair_collisions),
+                merges=int(res.totals.merges), mean_vz=vz, steps=steps,
+                wall_collisions=int(res.totals.wall_collisions))
+
+
+def jaxcoh_dt_scan(ladder):
+    """Largest dt of ``ladder`` agreeing with dt/10 on all three checks."""
+    tau = lc.DENSITY * lc.DIAMETER**2 / (18 * lc.AIR_VISCOSITY)
+    v_settle = lc.GRAVITY * tau * (1 - 1.2 / lc.DENSITY)
+    rows, best = [], None
+    for dt in sorted(ladder):
+        fine, coarse = dt / 10, dt
+        row = dict(dt=dt)
+        ok = True
+        for v in (1.0, 0.2, 0.05):
+            ec, mc = _binary(coarse, v)
+            ef, mf = _binary(fine, v)
+            row[f"binary_{v}"] = dict(coarse=ec, fine=ef, merged=[mc, mf])
+            ok &= (mc == mf) and (mc or abs(ec - ef) <= 0.01 * abs(ef))
+        sc, _ = _settling(coarse)
+        sf, _ = _settling(fine)
+        row["settling_vz"] = dict(coarse=sc, fine=sf, stokes=-v_settle)
+        ok &= abs(sc - sf) <= 0.01 * abs(sf)
+        bc, bf = _box_outcome(coarse), _box_outcome(fine)
+        row["box"] = dict(coarse=bc, fine=bf)
+        for key in ("pair_collisions", "merges"):
+            ok &= abs(bc[key] - bf[key]) <= 0.1 * max(bf[key], 10)
+        ok &= abs(bc["mean_vz"] - bf["mean_vz"]) <= 0.05 * v_settle
+        row["ok"] = bool(ok)
+        rows.append(row)
+        log(f"jaxcoh dt={dt:.1e}: ok={ok} {row}")
+        if ok:
+            best = dt
+        else:
+            break
+    return best, rows
+
+
+# ------------------------------------------------------------------ throughput
+
+
+def jaxcoh_box_speed(n, dt, repeats, k):
+    config, params, state = box_case(n, dt)
+    nbrs = tp.allocate(config, state)
+    run = tp.jaxcoh_runner(config, params, state, nbrs, k)
+    t0 = time.perf_counter()
+    run()
+    comp = time.perf_counter() - t0
+    ts = [tp.timed(run) for _ in range(repeats)]
+    t = statistics.median(ts)
+    _, _, tot = run()
+    return dict(wall_s=t, steps=k, psps=n * k / t, sim_s_per_wall_s=k * dt / t,
+                compile_s=comp, status=int(tot.status),
+                pair_collisions=int(tot.pair_collisions), times=ts)
+
+
+# ------------------------------------------------------------------ model check
+
+
+def jaxcoh_bed(dt=1e-7, n_side=6, n_layers=6, volume_fraction=0.4, v_deposit=0.03,
+               seed=0, t_end=4e-4):
+    """The LAMMPS_NOTES (c) deposit with jaxcoh (walls for the periodic sides)."""
+    rng = np.random.default_rng(seed)
+    n = n_side * n_side * n_layers
+    d = lc.DIAMETER
+    a = d * (math.pi / (6.0 * volume_fraction)) ** (1.0 / 3.0)
+    lx = n_side * a
+    idx = np.array(np.unravel_index(np.arange(n), (n_side, n_side, n_layers))).T
+    pos = (idx + 0.5) * a + rng.uniform(-0.5, 0.5, (n, 3)) * (a - d) * 0.999
+    pos[:, 2] += 0.02 * d
+    vel = np.zeros((n, 3))
+    vel[:, 2] = -v_deposit
+    vel += rng.normal(0.0, 0.1 * v_deposit, (n, 3))
+    zhi = (n_layers + 3) * a + 2 * d
+    config = jc.Config(dim=3, box=(lx, lx, zhi), dt=dt, capacity=n, drag="none",
+                       merge=False)
+    params = params3()
+    state = jc.init_state(config, params, pos, R, velocity=vel)
+    steps = int(round(t_end / dt))
+    t0 = time.perf_counter()
+    res = simulate.run(config, params, state, steps, nbrs=tp.allocate(config, state),
+                       chunk_steps=500, record_every=500, progress=False)
+    wall = time.perf_counter() - t0
+    x = np.asarray(res.state.position)
+    v = np.asarray(res.state.velocity)
+    top = x[:, 2] + R
+    cells = np.floor(x[:, :2] / d).astype(int)
+    keys = cells[:, 0] * 10_000 + cells[:, 1]
+    bed_height = float(np.mean([top[keys == k].max() for k in np.unique(keys)]))
+    below = x[:, 2] < 0.8 * bed_height
+    solid = float(below.sum() * math.pi * d**3 / 6 / (lx * lx * 0.8 * bed_height))
+    ke0 = 0.5 * np.sum(vel**2)
+    return dict(n=n, bed_height=bed_height, bed_top=float(top.max()),
+                solid_fraction=solid, ke_ratio=float(0.5 * np.sum(v**2) / ke0),
+                steps=steps, dt=dt, wall_s=wall,
+                pair_collisions=int(res.totals.pair_collisions),
+                max_overlap=float(res.totals.max_overlap))
+
+
+def sticking_check(speeds=(0.02, 0.1, 1.0)):
+    rows = []
+    for v in speeds:
+        e_jc, merged = _binary(1e-7, v)
+        lam = lc.binary_collision(0.01 * lc.hertz_contact_time(v), v)
+        rows.append(dict(v=v, jaxcoh_stick=merged, jaxcoh_e=e_jc,
+                         lammps_stick=bool(lam["stuck"]),
+                         lammps_e=lam["restitution"]))
+        log(f"sticking v={v}: {rows[-1]}")
+    return rows
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--lammps-scan", action="store_true",
+                   help="rerun the LAMMPS dt scan (slow) instead of the notes' dt")
+    p.add_argument("--no-bed", action="store_true", help="skip the bed comparison")
+    p.add_argument("--repeats", type=int, default=None)
+    args = p.parse_args(argv)
+    repeats = args.repeats or (3 if args.quick else 5)
+    t_start = time.perf_counter()
+    out = dict(machine=tp.machine_info(), quick=args.quick)
+
+    eta, e1 = lc.calibrate_damping()
+    lc.ETA_N0 = eta
+    out["lammps_eta_n0"], out["lammps_e_at_1mps"] = eta, e1
+    if args.lammps_scan:
+        best, _ = lc.dt_scan(0.1)
+        lammps_dt = (best or 0.002) * lc.hertz_contact_time(0.1)
+    else:
+        lammps_dt = lc.DEFAULT_DT_OVER_TC * lc.hertz_contact_time(1.0)
+    out["lammps_dt_source"] = ("dt_scan rerun" if args.lammps_scan else
+                               "LAMMPS_NOTES.md dt scan: 0.01 t_c(0.1 m/s)")
+
+    ladder = [1e-6] if args.quick else [1e-7, 1e-6, 1e-5]
+    jaxcoh_dt, scan = jaxcoh_dt_scan(ladder)
+    out["jaxcoh_dt_scan"] = scan
+    if jaxcoh_dt is None:
+        jaxcoh_dt = min(ladder) / 10
+        out["jaxcoh_dt_note"] = "no ladder dt passed; using the smallest / 10"
+
+    sizes = [(1000, 5000), (10_000, 500)] if args.quick else \
+        [(1000, 20_000), (10_000, 2000), (100_000, 200)]
+    cases = []
+    for n, lsteps in sizes:
+        lam = lc.run_box(n, lammps_dt, lsteps)
+        k = int(max(5, min(100, 2e5 // n)))
+        jx = jaxcoh_box_speed(n, jaxcoh_dt, repeats, k)
+        row = dict(N=n, lammps_dt=lammps_dt, jaxcoh_dt=jaxcoh_dt,
+                   lammps_psps=lam["particle_steps_per_s"], jaxcoh_psps=jx["psps"],
+                   lammps_sim_s_per_wall_s=lam["sim_s_per_wall_s"],
+                   jaxcoh_sim_s_per_wall_s=jx["sim_s_per_wall_s"],
+                   ratio=jx["sim_s_per_wall_s"] / lam["sim_s_per_wall_s"],
+                   psps_ratio=jx["psps"] / lam["particle_steps_per_s"],
+                   lammps_steps=lsteps, lammps_wall_s=lam["wall_s"],
+                   lammps_contacts_end=lam["contacts_end"],
+                   jaxcoh_steps=k, jaxcoh_wall_s=jx["wall_s"],
+                   jaxcoh_compile_s=jx["compile_s"], jaxcoh_status=jx["status"],
+                   jaxcoh_pair_collisions=jx["pair_collisions"])
+        cases.append(row)
+        log(f"N={n}: {row}")
+    out["cases"] = cases
+    out["sticking"] = sticking_check()
+    if not args.no_bed:
+        out["jaxcoh_bed"] = jaxcoh_bed()
+        log(f"jaxcoh bed: {out['jaxcoh_bed']}")
+        if args.quick:
+            out["lammps_bed"] = dict(bed_height=5.55e-6, solid_fraction=0.42,
+                                     source="LAMMPS_NOTES.md (c), not rerun in quick")
+        else:
+            bed = lc.settled_bed(lc.BED_DT_OVER_TC * lc.hertz_contact_time(1.0))
+            out["lammps_bed"] = {k: v for k, v in bed.items() if k != "ke_history"}
+    out["wall_s"] = time.perf_counter() - t_start
+    if args.json:
+        print(json.dumps(out, default=float))
+    return out
+
+
+if __name__ == "__main__":
+    main()
