@@ -244,7 +244,7 @@ def allocate(
     first = nb.allocate(config, members[0], cutoff=cutoff, skin=skin,
                         capacity_multiplier=capacity_multiplier,
                         extra_capacity=extra_capacity)
-    extra = config.capacity if extra_capacity is None else extra_capacity
+    extra = 1 if extra_capacity is None else extra_capacity
     # The other members are allocated by the first list's own jax-md builder (its
     # ``update_fn`` with no previous list), so jax-md's jitted kernels compile once.
     lists = [first] + [
@@ -285,7 +285,7 @@ def _pad_and_stack(config, members, lists, cutoff, skin, mult, extra):
     need_cells = max(cell_cap)
     # The template's static cell capacity must hold every member's cells too.
     while (template.nl.cell_list_capacity or 0) < need_cells:
-        more = (extra if extra is not None else config.capacity) + need_cells - (
+        more = (extra if extra is not None else 1) + need_cells - (
             template.nl.cell_list_capacity or 0)
         template = nb.allocate(config, members[t], cutoff=cutoff, skin=skin,
                                capacity_multiplier=mult, extra_capacity=more)

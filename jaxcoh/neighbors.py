@@ -86,11 +86,12 @@ def allocate(
       cutoff: pair cutoff (m); default ``config.cutoff`` or :func:`required_cutoff`.
       skin: rebuild shell (m); default ``config.skin`` or 0.5 cutoff.
       capacity_multiplier: head-room of the pair buffer.
-      extra_capacity: fixed extra pair slots beyond jax-md's estimate; default
-        ``config.capacity`` (so a list allocated with no pairs yet is not empty).
+      extra_capacity: extra pair slots *per particle* beyond jax-md's estimate
+        (jax-md's sparse formats multiply it by the number of particles); default 1,
+        so a list allocated with no pairs yet is not empty.
     """
     if extra_capacity is None:
-        extra_capacity = config.capacity
+        extra_capacity = 1
     box = np.asarray(config.box, dtype=np.float64)
     cutoff = float(cutoff or config.cutoff or required_cutoff(config, state))
     skin = float(skin or config.skin or 0.5 * cutoff)
@@ -107,7 +108,16 @@ def allocate(
     fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
                       str(state.position.dtype))
     nl = fn.allocate(state.position, extra_capacity=extra_capacity)
+    # jax-md builds a fresh cell-list closure per allocation; reuse one per setting
+    # so that a re-allocated list of the same shapes does not recompile the step.
+    key = (fn, nl.cell_list_capacity, nl.max_occupancy)
+    if nl.cell_list_fn is not None:
+        nl = dataclasses.replace(nl, cell_list_fn=_CELL_FNS.setdefault(key,
+                                                                        nl.cell_list_fn))
     return Neighbors(nl=nl, cutoff=cutoff, skin=skin, all_pairs=all_pairs)
+
+
+_CELL_FNS: dict = {}
 
 
 @functools.lru_cache(maxsize=64)
@@ -126,14 +136,20 @@ def _neighbor_fn(box, cutoff, skin, mult, use_cells, dtype):
     )
 
 
+def grow_kwargs(config: Config, nbrs: Neighbors, need_cutoff: float | None = None
+                ) -> dict:
+    """The :func:`allocate` arguments of a larger list after an overflow (host)."""
+    if need_cutoff is not None and need_cutoff > nbrs.cutoff:
+        return dict(cutoff=1.5 * need_cutoff)
+    n = max(config.capacity, 1)
+    extra = max(-(-nbrs.idx.shape[1] // (2 * n)), 1)  # +50 % pairs, per particle
+    return dict(cutoff=nbrs.cutoff, skin=nbrs.skin or None, extra_capacity=extra)
+
+
 def grow(config: Config, state: ParticleState, nbrs: Neighbors,
          need_cutoff: float | None = None) -> Neighbors:
     """Host side: a larger list after overflow (more pairs, or a larger cutoff)."""
-    if need_cutoff is not None and need_cutoff > nbrs.cutoff:
-        return allocate(config, state, cutoff=1.5 * need_cutoff)
-    extra = max(int(0.5 * nbrs.idx.shape[1]), 64, config.capacity)
-    return allocate(config, state, cutoff=nbrs.cutoff, skin=nbrs.skin or None,
-                    extra_capacity=extra)
+    return allocate(config, state, **grow_kwargs(config, nbrs, need_cutoff))
 
 
 def brute_force_pairs(position, radius_reach: float) -> set[tuple[int, int]]:

@@ -362,11 +362,7 @@ class _Allocation:
     @classmethod
     def grown(cls, config, state, nbrs, need_cutoff=None) -> _Allocation:
         """The arguments :func:`jaxcoh.neighbors.grow` uses (mirrored here)."""
-        if need_cutoff is not None and need_cutoff > nbrs.cutoff:
-            return cls(state, dict(cutoff=1.5 * need_cutoff))
-        extra = max(int(0.5 * nbrs.idx.shape[1]), 64, config.capacity)
-        return cls(state, dict(cutoff=nbrs.cutoff, skin=nbrs.skin or None,
-                               extra_capacity=extra))
+        return cls(state, nb.grow_kwargs(config, nbrs, need_cutoff))
 
 
 _STATE_FIELDS = [f.name for f in dataclasses.fields(ParticleState)]

@@ -1,4 +1,11 @@
-"""Small helpers shared by the tests (not a test module)."""
+"""Small helpers shared by the tests (not a test module).
+
+Compiled rollouts are cached per (config, n_steps, record_every, observe), with the
+parameters, state and neighbour list as arguments, so tests that share a set-up share
+one compilation.
+"""
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -25,17 +32,24 @@ def ballistic_config(dim=2, box=None, dt=1e-3, capacity=1, **kw):
     return jc.Config(dim=dim, box=box, dt=dt, capacity=capacity, **base)
 
 
-def make_rollout(config, params, state, n_steps, record_every=0, observe=None):
-    """jit-compiled ``f(params, state) -> (state, totals, records)``."""
-    nbrs = jc.allocate(config, state)
+@functools.cache
+def compiled_rollout(config, n_steps, record_every=0, observe=None):
+    """jit ``f(params, state, nbrs) -> (state, totals, records)`` (cached)."""
     step = jc.make_step(config)
 
     @jax.jit
-    def f(p, s):
-        s, _, tot, rec = rollout(step, p, s, nbrs, n_steps, record_every, observe)
+    def f(p, s, n):
+        s, _, tot, rec = rollout(step, p, s, n, n_steps, record_every, observe)
         return s, tot, rec
 
     return f
+
+
+def make_rollout(config, params, state, n_steps, record_every=0, observe=None):
+    """``f(params, state) -> (state, totals, records)`` on a list allocated for state."""
+    nbrs = jc.allocate(config, state)
+    f = compiled_rollout(config, n_steps, record_every, observe)
+    return lambda p, s: f(p, s, nbrs)
 
 
 def with_arrays(state, position=None, velocity=None):
@@ -58,3 +72,8 @@ def central_fd(f, x, h):
         e.flat[k] = h
         g.flat[k] = (float(f(jnp.asarray(x + e))) - float(f(jnp.asarray(x - e)))) / (2 * h)
     return g
+
+
+def observe_y(state, totals):
+    """Height of slot 0 and the wall-collision count (for 1-particle tests)."""
+    return state.position[0, 1], totals.wall_collisions

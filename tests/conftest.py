@@ -1,9 +1,21 @@
-"""Test configuration: float64 by default (the library itself never flips x64)."""
+"""Test configuration: float64 by default (the library itself never flips x64).
+
+Compilation dominates the suite's time on a 2-core machine, so the tests use XLA's
+lowest backend optimisation level (numerics are unchanged: no fast-math) and JAX's
+persistent compilation cache, so that identical programs compile once per run.
+"""
 
 import os
+import pathlib
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               " --xla_backend_optimization_level=0").strip()
 
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
+_cache = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"
+jax.config.update("jax_compilation_cache_dir", str(_cache))
+jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

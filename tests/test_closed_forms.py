@@ -1,5 +1,6 @@
 """PHYSICS.md section 10, cases 1-8: each expected value computed here from formulas."""
 
+import functools
 import math
 
 import jax
@@ -8,15 +9,46 @@ import numpy as np
 import pytest
 
 import jaxcoh as jc
+from jaxcoh import fluid
+from jaxcoh.simulate import rollout
 from tests._util import (
     ballistic_config,
-    central_fd,
+    compiled_rollout,
     make_rollout,
     no_fluid,
+    observe_y,
     with_arrays,
 )
 
 G = 9.81
+
+
+# One set-up for 10.1, 10.2 and 10.4: a single sphere (r = 0.1) in a 2 m box, dt =
+# 2 ms, 1500 steps recorded every step; one forward and one gradient compilation.
+R1, DT1, N1 = 0.1, 0.002, 1500
+C1 = ballistic_config(dt=DT1)
+
+
+@functools.cache
+def _c1_grad():
+    step = jc.make_step(C1)
+
+    def y_at(y0, k, p, s, nb):
+        pos = jnp.stack([s.position[0, 0], y0])[None]
+        records = rollout(step, p, with_arrays(s, position=pos), nb, N1, 1,
+                          observe_y)[3]
+        return records[0][k]
+
+    return jax.jit(jax.grad(y_at))
+
+
+def _c1(params, x0, y0, v0=(0.0, 0.0)):
+    """Heights (every step) and wall-hit counts; and d y[k] / d y0 as a function."""
+    st = jc.init_state(C1, params, [[x0, y0]], R1, velocity=[v0])
+    nb = jc.allocate(C1, st)
+    _, _, (ys, hits) = compiled_rollout(C1, N1, 1, observe_y)(params, st, nb)
+    grad = lambda k, y=y0: float(_c1_grad()(jnp.asarray(y), k, params, st, nb))
+    return np.asarray(ys), np.asarray(hits), grad, (st, nb)
 
 
 # ---------------------------------------------------------------- 10.1 TOI vs naive
@@ -36,21 +68,14 @@ def _naive_final_y(y0, e, n_steps=203, dt=0.002):
 @pytest.mark.parametrize("e", [1.0, 0.9])
 def test_toi_gradient_is_minus_e_where_naive_gives_plus_one(e):
     # Ground at centre height 0.1: a particle of radius 0.1 above the floor y = 0.
-    dt, n, y0 = 0.002, 203, 0.5001
-    T = n * dt
-    cfg = ballistic_config(dt=dt)
+    n, y0 = 203, 0.5001
+    T = n * DT1
     p = no_fluid(gravity=False, restitution=e)
-    st = jc.init_state(cfg, p, [[0.7, y0]], 0.1, velocity=[[-1.0, -2.0]])
-    f = make_rollout(cfg, p, st, n)
-
-    def final_y(y):
-        s = with_arrays(st, position=jnp.stack([jnp.asarray(0.7), y])[None])
-        return f(p, s)[0].position[0, 1]
-
+    ys, _, grad, _ = _c1(p, 0.7, y0, (-1.0, -2.0))
     t_hit = (y0 - 0.1) / 2.0
     expected = 0.1 + e * 2.0 * (T - t_hit)
-    assert float(final_y(jnp.asarray(y0))) == pytest.approx(expected, abs=1e-12)
-    assert float(jax.grad(final_y)(jnp.asarray(y0))) == pytest.approx(-e, abs=1e-12)
+    assert ys[n - 1] == pytest.approx(expected, abs=1e-12)
+    assert grad(n - 1) == pytest.approx(-e, abs=1e-12)
     # The naive scheme gets the gradient sign wrong (+1), which TOI fixes.
     naive_grad = float(jax.grad(lambda y: _naive_final_y(y, e))(jnp.asarray(y0)))
     assert naive_grad == pytest.approx(1.0, abs=1e-12)
@@ -58,37 +83,58 @@ def test_toi_gradient_is_minus_e_where_naive_gives_plus_one(e):
 
 # ---------------------------------------------------------------- 10.2 bounce sensitivity
 def test_gravity_bounce_height_and_sensitivity():
-    e, h0, T, dt, r = 0.9, 1.0, 0.6, 1e-3, 0.01
-    cfg = ballistic_config(dt=dt)
+    e, h0, T = 0.9, 1.0, 0.6
+    k = round(T / DT1) - 1
     p = no_fluid(restitution=e)
-    st = jc.init_state(cfg, p, [[1.0, r + h0]], r)
-    f = make_rollout(cfg, p, st, round(T / dt))
-
-    def final_y(h):
-        s = with_arrays(st, position=jnp.stack([jnp.asarray(1.0), r + h])[None])
-        return f(p, s)[0].position[0, 1] - r
-
+    ys, _, grad, _ = _c1(p, 1.0, R1 + h0)
     t0 = math.sqrt(2 * h0 / G)
     s = T - t0
     y_expected = e * G * t0 * s - 0.5 * G * s * s
     dy_expected = (1 + e) * G * s / math.sqrt(2 * G * h0) - e
     assert dy_expected == pytest.approx(-0.27522, abs=5e-6)
-    assert float(final_y(jnp.asarray(h0))) == pytest.approx(y_expected, abs=1e-10)
-    grad = float(jax.grad(final_y)(jnp.asarray(h0)))
-    assert grad == pytest.approx(dy_expected, abs=1e-9)
-    fd = central_fd(lambda h: final_y(h[0]), [h0], 1e-6)[0]
-    assert grad == pytest.approx(fd, abs=1e-7)
+    assert y_expected == pytest.approx(0.48377, abs=5e-6)
+    assert ys[k] - R1 == pytest.approx(y_expected, abs=1e-10)
+    g = grad(k)
+    assert g == pytest.approx(dy_expected, abs=1e-9)
+    h = 1e-6
+    fd = (_c1(p, 1.0, R1 + h0 + h)[0][k] - _c1(p, 1.0, R1 + h0 - h)[0][k]) / (2 * h)
+    assert g == pytest.approx(fd, abs=1e-7)
+
+
+# ---------------------------------------------------------------- 10.4 bounce sequence
+@pytest.mark.parametrize("h0, impacts_in_3s", [(1.8, 3), (1.4, 3), (1.0, 4)])
+def test_bounce_sequence(h0, impacts_in_3s):
+    e = 0.9
+    p = no_fluid(restitution=e)
+    ys, hits, _, _ = _c1(p, 1.0, R1 + h0)
+    y = ys - R1
+    assert int(hits[-1]) == impacts_in_3s
+    t0 = math.sqrt(2 * h0 / G)
+    impact_times = t0 + np.concatenate([[0.0], np.cumsum([2 * e**k * t0 for k in
+                                                           range(1, 5)])])
+    assert impacts_in_3s == int(np.sum(impact_times < 3.0))
+    first_steps = np.searchsorted(hits, np.arange(1, impacts_in_3s + 1))
+    sim_times = (first_steps + 1) * DT1  # the event lies inside that step
+    np.testing.assert_allclose(sim_times, impact_times[:impacts_in_3s], atol=DT1)
+    # Apex heights between impacts: h_n = e^(2n) h0 (sampled every dt: g dt^2/8).
+    for k in range(1, impacts_in_3s):
+        seg = y[first_steps[k - 1] + 1:first_steps[k]]
+        assert seg.max() == pytest.approx(e ** (2 * k) * h0, abs=G * DT1 * DT1)
+    t_inf = t0 * (1 + e) / (1 - e)
+    assert t_inf > 3.0  # no rest within the paper's 3 s without drag
 
 
 # ---------------------------------------------------------------- 10.3 two balls
+# Shared by 10.3 and 10.7: two spheres in a 10 m x 2 m box, dt = 10 ms, 100 steps.
+C2, N2 = ballistic_config(box=(10.0, 2.0), dt=1e-2, capacity=2), 100
+
 @pytest.mark.parametrize("e", [1.0, 0.5])
 def test_two_ball_gradient(e):
-    r, T, dt = 0.1, 1.0, 1e-2
-    cfg = ballistic_config(box=(10.0, 2.0), dt=dt, capacity=2)
+    r, T = 0.1, 1.0
     p = no_fluid(gravity=False, restitution=e)
     base = np.array([3.0, 1.0])
-    st = jc.init_state(cfg, p, [base, base + [0.52, 0.0]], r)
-    f = make_rollout(cfg, p, st, round(T / dt))
+    st = jc.init_state(C2, p, [base, base + [0.52, 0.0]], r)
+    f = make_rollout(C2, p, st, N2)
 
     def x2_final(z):
         x1, x2, v0, u0 = z
@@ -113,83 +159,43 @@ def test_two_ball_gradient(e):
         np.testing.assert_allclose(expected, [0.75, 0.25, 0.75, 0.25], atol=1e-12)
 
 
-# ---------------------------------------------------------------- 10.4 bounce sequence
-@pytest.mark.parametrize("h0, impacts_in_3s", [(1.8, 3), (1.4, 3), (1.0, 4)])
-def test_bounce_sequence(h0, impacts_in_3s):
-    e, dt, r = 0.9, 1e-4, 0.005
-    n = round(3.0 / dt)
-    cfg = ballistic_config(box=(1.0, 2.0), dt=dt)
-    p = no_fluid(restitution=e)
-    st = jc.init_state(cfg, p, [[0.5, r + h0]], r)
-    observe = lambda s, tot: (s.position[0, 1] - r, tot.wall_collisions)
-    _, tot, (y, hits) = make_rollout(cfg, p, st, n, 1, observe)(p, st)
-    y, hits = np.asarray(y), np.asarray(hits)
-    assert int(tot.wall_collisions) == impacts_in_3s
-    t0 = math.sqrt(2 * h0 / G)
-    impact_times = t0 + np.concatenate([[0.0], np.cumsum([2 * e**k * t0 for k in
-                                                           range(1, 5)])])
-    first_steps = np.searchsorted(hits, np.arange(1, impacts_in_3s + 1))
-    sim_times = (first_steps + 1) * dt  # the event lies inside that step
-    np.testing.assert_allclose(sim_times, impact_times[:impacts_in_3s], atol=dt)
-    # Apex heights between impacts: h_n = e^(2n) h0 (sampled every dt: g dt^2/8).
-    for k in range(1, impacts_in_3s):
-        seg = y[first_steps[k - 1] + 1:first_steps[k]]
-        assert seg.max() == pytest.approx(e ** (2 * k) * h0, abs=G * dt * dt)
-    assert impacts_in_3s == sum(impact_times < 3.0)
-    t_inf = t0 * (1 + e) / (1 - e)
-    assert t_inf > 3.0  # no rest within the paper's 3 s without drag
-
-
 # ---------------------------------------------------------------- 10.5 Stokes settling
 @pytest.mark.parametrize("diameter", [0.3e-6, 1e-6, 10e-6])
-@pytest.mark.parametrize("dt_over_tau", [0.01, 1.0, 1000.0])
-def test_stokes_settling_exact_for_any_dt(diameter, dt_over_tau):
+def test_stokes_settling_exact_for_any_dt(diameter):
+    """fluid.fly reproduces v(t), x(t) of PHYSICS.md 2.2 for dt from 0.01 to 1000 tau."""
     rho_p, mu, rho_f = 4230.0, 1.81e-5, 1.2
     tau = rho_p * diameter**2 / (18 * mu)
     vt = tau * G * (1 - rho_f / rho_p)
-    dt = dt_over_tau * tau
-    n = 5
-    box = (1e-2, 1.0)
-    cfg = jc.Config(dim=2, box=box, dt=dt, capacity=1, drag="stokes",
-                    cohesion="none", criterion="none")
     p = jc.Params.tio2(dim=2)
-    y0 = 0.5
-    st = jc.init_state(cfg, p, [[5e-3, y0]], diameter / 2)
-    _, _, (vy, y) = make_rollout(cfg, p, st, n, 1,
-                                 lambda s, t: (s.velocity[0, 1], s.position[0, 1]))(p, st)
-    t = dt * np.arange(1, n + 1)
-    v_exact = -vt * (1 - np.exp(-t / tau))
-    y_exact = y0 - vt * (t - tau * (1 - np.exp(-t / tau)))
-    np.testing.assert_allclose(np.asarray(vy), v_exact, rtol=1e-12, atol=1e-18)
-    np.testing.assert_allclose(np.asarray(y) - y0, y_exact - y0, rtol=1e-10,
-                               atol=1e-16)
+    cfg = jc.Config(dim=2, box=(1.0, 1.0), capacity=1, drag="stokes")
+    r = jnp.asarray([diameter / 2])
+    m = jnp.asarray([rho_p * math.pi * diameter**3 / 6])
+    x0 = jnp.asarray([[0.5, 0.5]])
+    v0 = jnp.zeros((1, 2))
+    lam, acc = fluid.coefficients(cfg, p, x0, v0, r, m, 0.0)
+    assert float(1 / lam[0]) == pytest.approx(tau, rel=1e-12)
+    for dt_over_tau in (0.01, 1.0, 1000.0):
+        dt = dt_over_tau * tau
+        x, v = x0, v0
+        for k in range(1, 6):
+            x, v = fluid.fly(x, v, lam, acc, jnp.asarray([dt]))
+            t = k * dt
+            v_exact = -vt * (1 - math.exp(-t / tau))
+            y_exact = -vt * (t - tau * (1 - math.exp(-t / tau)))
+            assert float(v[0, 1]) == pytest.approx(v_exact, rel=1e-12, abs=1e-300)
+            assert float(x[0, 1]) - 0.5 == pytest.approx(y_exact, rel=1e-9, abs=2e-16)
+    # At t = tau the velocity is (1 - 1/e) v_t.
+    _, v = fluid.fly(x0, v0, lam, acc, jnp.asarray([tau]))
+    assert float(-v[0, 1] / vt) == pytest.approx(1 - math.exp(-1), rel=1e-12)
 
 
-def test_velocity_after_one_relaxation_time():
-    d = 1e-6
-    tau = 4230.0 * d**2 / (18 * 1.81e-5)
-    assert tau == pytest.approx(1.2983e-5, rel=1e-4)
-    cfg = jc.Config(dim=2, box=(1e-3, 1e-3), dt=tau, capacity=1, drag="stokes",
-                    cohesion="none", criterion="none")
-    p = jc.Params.tio2(dim=2)
-    st = jc.init_state(cfg, p, [[5e-4, 5e-4]], d / 2)
-    s, _, _ = make_rollout(cfg, p, st, 1)(p, st)
-    vt = tau * G * (1 - 1.2 / 4230.0)
-    assert vt == pytest.approx(1.2733e-4, rel=1e-4)
-    assert float(-s.velocity[0, 1] / vt) == pytest.approx(1 - math.exp(-1), rel=1e-12)
-
-
-def test_one_micron_tio2_stable_at_one_millisecond():
-    """tau_p ~ 13 us, dt = 1 ms: the exponential update stays exact (no blow-up)."""
-    cfg = jc.Config(dim=2, box=(1e-3, 1e-2), dt=1e-3, capacity=1, drag="stokes",
-                    cohesion="none", criterion="none")
-    p = jc.Params.tio2(dim=2)
-    st = jc.init_state(cfg, p, [[5e-4, 5e-3]], 0.5e-6, velocity=[[1.0, 1.0]])
-    s, tot, _ = make_rollout(cfg, p, st, 20)(p, st)
-    tau = 4230.0 * 1e-12 / (18 * 1.81e-5)
-    vt = tau * G * (1 - 1.2 / 4230.0)
-    np.testing.assert_allclose(np.asarray(s.velocity[0]), [0.0, -vt], atol=1e-15)
-    assert int(tot.status) == 0
+def test_stokes_table_values():
+    for d, tau_t, vt_t in ((0.3e-6, 1.1685e-6, 1.1460e-5), (1e-6, 1.2983e-5, 1.2733e-4),
+                           (10e-6, 1.2983e-3, 1.2733e-2)):
+        p = jc.Params.tio2(dim=2)
+        assert float(fluid.relaxation_time(p, d / 2)) == pytest.approx(tau_t, rel=1e-4)
+        assert float(-fluid.terminal_velocity_stokes(p, d / 2)[1]) == pytest.approx(
+            vt_t, rel=1e-4)
 
 
 # ---------------------------------------------------------------- 10.6 Schiller-Naumann
@@ -214,26 +220,64 @@ def _sn_terminal(d, rho_p=4230.0, mu=1.81e-5, rho_f=1.2):
 
 @pytest.mark.parametrize("d, table", [(100e-6, 0.85279), (1e-3, 9.4307), (20e-3, 45.77)])
 def test_schiller_naumann_terminal_velocity(d, table):
+    """The drag law balances the buoyant weight exactly at the terminal speed."""
     vt = _sn_terminal(d)
     assert vt == pytest.approx(table, rel=2e-4)
-    tau = 4230.0 * d**2 / (18 * 1.81e-5)
-    cfg = jc.Config(dim=2, box=(1.0, 1.0), dt=tau / 5, capacity=1,
-                    drag="schiller_naumann", cohesion="none", criterion="none")
+    cfg = jc.Config(dim=2, box=(1.0, 1.0), capacity=1)
+    p = jc.Params.tio2(dim=2)
+    r = jnp.asarray([d / 2])
+    m = jnp.asarray([4230.0 * math.pi * d**3 / 6])
+    lam, acc = fluid.coefficients(cfg, p, jnp.asarray([[0.5, 0.5]]),
+                                  jnp.asarray([[0.0, -vt]]), r, m, 0.0)
+    net = acc - lam[:, None] * jnp.asarray([[0.0, -vt]])
+    assert abs(float(net[0, 1])) < 1e-9 * G
+
+
+# One stepped set-up for the drag tests: a sphere in a 1 m box, dt = 1 ms.
+C5, N5 = jc.Config(dim=2, box=(1.0, 1.0), dt=1e-3, capacity=1), 2000
+
+
+def test_schiller_naumann_hover_in_updraft():
+    d = 100e-6
+    vt = _sn_terminal(d)
     p = jc.Params.tio2(dim=2, fluid_velocity=[0.0, vt])  # an updraft holds it
-    st = jc.init_state(cfg, p, [[0.5, 0.5]], d / 2, velocity=[[0.0, vt * 0.5]])
-    s, _, _ = make_rollout(cfg, p, st, 400)(p, st)
-    # Hovering: particle velocity -> 0 when the updraft equals the settling speed.
+    st = jc.init_state(C5, p, [[0.5, 0.5]], d / 2, velocity=[[0.0, vt * 0.5]])
+    s, tot, _ = make_rollout(C5, p, st, N5)(p, st)
+    # Hovering: the particle velocity -> 0 when the updraft equals the settling speed.
     assert abs(float(s.velocity[0, 1])) < 1e-6 * vt
+    assert int(tot.status) == 0
+
+
+def test_one_micron_tio2_stable_at_one_millisecond():
+    """tau_p ~ 13 us, dt = 1 ms: the exponential update stays exact (no blow-up)."""
+    d = 1e-6
+    p = jc.Params.tio2(dim=2)
+    st = jc.init_state(C5, p, [[0.5, 0.5]], d / 2, velocity=[[1.0, 1.0]])
+    s, tot, _ = make_rollout(C5, p, st, N5)(p, st)
+    vt = _sn_terminal(d)
+    np.testing.assert_allclose(np.asarray(s.velocity[0]), [0.0, -vt], rtol=1e-9,
+                               atol=1e-15)
+    # First step: linear drag at the start-of-step Reynolds number, exact flight; the
+    # velocity has relaxed to v_t within that step, so later steps settle at v_t (the
+    # second step's relaxation from the first step's terminal speed, at f(Re0), to the
+    # true one moves it by (w0 - v_t) tau ~ 3e-11 m).
+    tau = 4230.0 * d**2 / (18 * 1.81e-5)
+    re0 = 1.2 * math.sqrt(2.0) * d / 1.81e-5
+    tau0 = tau / (1 + 0.15 * re0**0.687)
+    w0 = -tau0 * G * (1 - 1.2 / 4230.0)
+    y1 = 0.5 + w0 * C5.dt + (1.0 - w0) * tau0 * (1 - math.exp(-C5.dt / tau0))
+    y_expected = y1 - vt * (N5 - 1) * C5.dt
+    assert float(s.position[0, 1]) == pytest.approx(y_expected, abs=1e-10)
+    assert int(tot.status) == 0
 
 
 # ---------------------------------------------------------------- 10.7 head-on
 def test_head_on_frictionless():
     m1, m2, v1, e = 2.0, 3.0, 1.5, 0.9
-    cfg = ballistic_config(box=(4.0, 2.0), dt=1e-3, capacity=2)
     p = no_fluid(gravity=False, restitution=e)
-    st = jc.init_state(cfg, p, [[1.0, 1.0], [1.25, 1.0]], 0.1, mass=[m1, m2],
+    st = jc.init_state(C2, p, [[1.0, 1.0], [1.25, 1.0]], 0.1, mass=[m1, m2],
                        velocity=[[v1, 0.0], [0.0, 0.0]])
-    s, tot, _ = make_rollout(cfg, p, st, 100)(p, st)
+    s, tot, _ = make_rollout(C2, p, st, N2)(p, st)
     m_eff = m1 * m2 / (m1 + m2)
     u1 = v1 - (1 + e) * m_eff * v1 / m1
     u2 = (1 + e) * m_eff * v1 / m2
