@@ -66,7 +66,9 @@ def required_cutoff(config: Config, state: ParticleState, gravity=9.81) -> float
     v = np.asarray(state.velocity)[alive]
     r_max = float(r.max()) if r.size else 1.0
     v_max = float(np.linalg.norm(v, axis=-1).max()) if v.size else 0.0
-    reach = 2.0 * (v_max * config.dt + 0.5 * abs(gravity) * config.dt**2)
+    # The step's per-particle reach is 2 |v| dt + |alpha| dt^2 / 2, and the in-step
+    # path curvature alpha is at most 2 |v| / dt (drag) plus gravity.
+    reach = 3.0 * v_max * config.dt + abs(gravity) * config.dt**2
     return 2.0 * r_max * 2.0 ** (1.0 / 3.0) + 2.0 * reach
 
 
