@@ -1,0 +1,57 @@
+"""Write the example datasets of this folder (synthetic, known truth, stated noise).
+
+    python calibration/make_data.py
+
+Truth: rutile TiO2 (Params.tio2) with e = 0.83, A = 1.5e-19 J, D_c = 0.4 nm
+(kappa = A / D_c^2 = 0.9375 N/m). Data are the engine's own output at the truth plus
+Gaussian noise of the stated sigma (seeded, so the files are reproducible):
+
+* data/rebound_pair.csv: 12 head-on impacts of two 1 um spheres, 0.25-2.5 m/s,
+  sigma = 0.01 m/s on the rebound speed (-> e and kappa);
+* data/rebound_pair_exact.csv: the same without noise;
+* data/rebound_wall.csv: 8 wall impacts of a 1 um sphere, sigma = 0.01 m/s (-> e only;
+  walls have no cohesion).
+"""
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+jax.config.update("jax_enable_x64", True)
+
+import jaxcoh as jc  # noqa: E402
+from jaxcoh import calibrate as cal  # noqa: E402
+
+HERE = Path(__file__).parent
+TRUTH = dict(restitution=0.83, hamaker=1.5e-19, contact_distance=0.4e-9)
+RADIUS = 0.5e-6
+UNITS = dict(impact_speed="m/s", rebound_speed="m/s", sigma="m/s")
+
+
+def rebound(kind, speeds, sigma, seed, name):
+    truth = jc.Params.tio2(2, **TRUTH)
+    pr = cal.rebound_problem(kind, speeds, np.zeros_like(speeds), RADIUS)
+    y = np.asarray(pr.predict(truth))
+    rng = np.random.default_rng(seed)
+    noisy = y + sigma * rng.normal(size=y.size) if sigma else y
+    cols = dict(impact_speed=speeds, rebound_speed=noisy)
+    if sigma:
+        cols["sigma"] = np.full(y.size, sigma)
+    comment = (f"synthetic {kind} rebound data from jaxcoh at e = 0.83, A = 1.5e-19 J, "
+               f"D_c = 0.4 nm;\nGaussian noise sigma = {sigma} m/s, seed {seed}")
+    return cal.write_table(HERE / "data" / name, f"rebound_{kind}", cols, UNITS,
+                           meta=dict(radius=RADIUS), comment=comment)
+
+
+def main():
+    v = np.geomspace(0.25, 2.5, 12)
+    for path in (rebound("pair", v, 0.01, 1, "rebound_pair.csv"),
+                 rebound("pair", v, 0.0, 0, "rebound_pair_exact.csv"),
+                 rebound("wall", np.geomspace(0.25, 2.5, 8), 0.01, 2,
+                         "rebound_wall.csv")):
+        print("wrote", path)
+
+
+if __name__ == "__main__":
+    main()
