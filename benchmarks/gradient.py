@@ -9,7 +9,7 @@ initial velocities, ``rollout(checkpoint=True)``), ``ratio = grad_s / forward_s`
 peak temporary memory XLA plans for the gradient with and without per-step
 ``jax.checkpoint`` (``compiled.memory_analysis().temp_size_in_bytes``, MiB). Memory is
 read from the compiled executable at the nominal step count; with ``--time-steps K``
-(``--quick`` sets K = 20) the timings run K steps instead and are scaled by
+the timings run K steps instead and are scaled by
 ``steps / K`` (the scan cost is linear in steps), so a quick run stays short on a CPU.
 
 The system: a 2-D cohesive granular gas of 10 um TiO2 spheres in air at area fraction
@@ -73,10 +73,15 @@ def case(n: int, steps: int, time_steps: int | None = None) -> dict:
     grad_of = {ck: jax.jit(jax.value_and_grad(
         lambda t, v, ck=ck, m=steps: loss(t, v, m, ck), argnums=(0, 1)))
         for ck in (True, False)}
-    mem = {ck: _mb(grad_of[ck].lower(theta, v0).compile()) for ck in (True, False)}
+    compiled = {ck: grad_of[ck].lower(theta, v0).compile() for ck in (True, False)}
+    mem = {ck: _mb(compiled[ck]) for ck in (True, False)}
 
     fwd = jax.jit(lambda t, v: loss(t, v, k, True))
-    grd = jax.jit(jax.value_and_grad(lambda t, v: loss(t, v, k, True), argnums=(0, 1)))
+    if k == steps:
+        grd = compiled[True]
+    else:
+        grd = jax.jit(jax.value_and_grad(lambda t, v: loss(t, v, k, True),
+                                         argnums=(0, 1)))
     jax.block_until_ready(fwd(theta, v0))
     jax.block_until_ready(grd(theta, v0))
     t0 = time.perf_counter()
@@ -96,12 +101,12 @@ def case(n: int, steps: int, time_steps: int | None = None) -> dict:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
-    ap.add_argument("--quick", action="store_true", help="small sizes, timed steps 20")
+    ap.add_argument("--quick", action="store_true", help="N = 32, 100; steps 100, 1000")
     ap.add_argument("--time-steps", type=int, default=None,
                     help="steps actually timed (scaled to the nominal count)")
     args = ap.parse_args(argv)
     if args.quick:
-        sizes, step_counts, ts = (32, 100), (100, 1000), args.time_steps or 20
+        sizes, step_counts, ts = (32, 100), (100, 1000), args.time_steps
     else:
         sizes, step_counts, ts = (100, 1000), (1000, 10000), args.time_steps
     cases = []
