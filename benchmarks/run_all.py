@@ -66,8 +66,11 @@ def _load(name):
     path = os.path.join(RESULTS, f"{name}.json")
     if not os.path.exists(path):
         return None
-    with open(path) as fh:
-        return json.load(fh)
+    try:
+        with open(path) as fh:
+            return json.load(fh)
+    except (OSError, ValueError):
+        return None
 
 
 def plots():
@@ -142,14 +145,57 @@ def plots():
     return made
 
 
+def markdown():
+    """Markdown tables of the saved results (for benchmarks/README.md)."""
+    out = []
+    tp = _load("throughput")
+    if tp and tp.get("cases"):
+        out += ["| dim | N | jaxcoh psps | jax-md soft-sphere psps | ratio |",
+                "|---|---|---|---|---|"]
+        out += [f"| {c['dim']} | {c['N']} | {c['jaxcoh_psps']:.3g} | "
+                f"{c['jaxmd_softsphere_psps']:.3g} | {c['ratio']:.2f} |"
+                for c in tp["cases"]]
+        out.append("")
+    rs = _load("reference_seed")
+    if rs and rs.get("cases"):
+        out += ["| N | seed s/step | jaxcoh s/step | speed-up |", "|---|---|---|---|"]
+        out += [f"| {c['N']} | {c['seed_s_per_step']:.3g} | "
+                f"{c['jaxcoh_s_per_step']:.3g} | {c['speedup']:.0f} |"
+                for c in rs["cases"]]
+        out.append(f"\nexponents: seed {rs['exponent_seed']:.2f}, jaxcoh "
+                   f"{rs['exponent_jaxcoh']:.2f}\n")
+    vl = _load("vs_lammps")
+    if vl and vl.get("cases"):
+        out += ["| N | LAMMPS dt | jaxcoh dt | LAMMPS psps | jaxcoh psps | "
+                "LAMMPS sim s/wall s | jaxcoh sim s/wall s | ratio |",
+                "|---|---|---|---|---|---|---|---|"]
+        out += [f"| {c['N']} | {c['lammps_dt']:.2g} | {c['jaxcoh_dt']:.2g} | "
+                f"{c['lammps_psps']:.3g} | {c['jaxcoh_psps']:.3g} | "
+                f"{c['lammps_sim_s_per_wall_s']:.3g} | "
+                f"{c['jaxcoh_sim_s_per_wall_s']:.3g} | {c['ratio']:.3g} |"
+                for c in vl["cases"]]
+        out.append("")
+    rf = _load("roofline")
+    if rf:
+        out.append(f"roofline N={rf['N']}: bandwidth {rf['bandwidth_gbs']:.2f} GB/s, "
+                   f"{rf['bytes_per_particle_step']:.0f} B and "
+                   f"{rf['flops_per_particle_step']:.0f} flop per particle-step, "
+                   f"achieved {rf['achieved_gbs']:.2f} GB/s = {rf['fraction']:.1%}")
+    return "\n".join(out)
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--plots-only", action="store_true")
+    p.add_argument("--markdown", action="store_true", help="print result tables")
     p.add_argument("--only", default=None, help="comma list of benchmark names")
     p.add_argument("--timeout", type=float, default=7200.0, help="per script, s")
     args = p.parse_args(argv)
     os.makedirs(RESULTS, exist_ok=True)
+    if args.markdown:
+        print(markdown())
+        return 0
     summary = []
     if not args.plots_only:
         only = set(args.only.split(",")) if args.only else None

@@ -215,8 +215,8 @@ def measure_case(dim, n, quick, repeats):
     )
 
 
-def profile(dim, n, quick, repeats):
-    """Cost of the jaxcoh step under variants, each timed next to the baseline step."""
+def profile(dim, n, quick, repeats, only=None):
+    """Cost of the jaxcoh step under variants, each timed next to jax-md's step."""
     base_cfg, params, state, nbrs = make_case(dim, n)
     k = steps_for(n, quick)
     variants = {
@@ -229,6 +229,8 @@ def profile(dim, n, quick, repeats):
         "projection_iterations=2": dict(projection_iterations=2),
         "drag=none": dict(drag="none"),
     }
+    if only:
+        variants = {k: v for k, v in variants.items() if k in only}
     rows = []
     md = jaxmd_runner(base_cfg, params, state, nbrs, k)
     for name, kw in variants.items():
@@ -240,6 +242,9 @@ def profile(dim, n, quick, repeats):
         rows.append(dict(variant=name, s_per_step=t / k, jaxmd_s_per_step=tm / k,
                          ratio=tm / t, candidates_max=int(tot.candidates),
                          pair_capacity=cfg.pairs, status=int(tot.status)))
+        print(json.dumps(rows[-1]), file=sys.stderr, flush=True)
+    if only and "dilute" not in only:
+        return dict(dim=dim, N=n, steps_per_call=k, rows=rows)
     # dilute: no resting contacts, almost no candidates (the same N, 100x the volume)
     cfg_d, p_d, s_d, n_d = make_case(dim, n, fraction=FRACTION[dim] / 100.0)
     runner = jaxcoh_runner(cfg_d, p_d, s_d, n_d, k)
@@ -305,6 +310,9 @@ def main(argv=None):
     p.add_argument("--x64", action="store_true", help="float64 on both sides")
     p.add_argument("--profile", action="store_true",
                    help="also time step variants (rounds, pair buffer, dilute)")
+    p.add_argument("--variants", type=str, default=None,
+                   help="comma list of profile variants (default all)")
+    p.add_argument("--profile-only", action="store_true")
     p.add_argument("--repeats", type=int, default=None)
     p.add_argument("--sizes", type=str, default=None, help="comma list of N")
     p.add_argument("--dims", type=str, default="2,3")
@@ -315,10 +323,11 @@ def main(argv=None):
     dims = [int(d) for d in args.dims.split(",")]
     t0 = time.perf_counter()
     cases = []
-    for dim in dims:
+    for dim in ([] if args.profile_only else dims):
         for n in sizes:
             row = measure_case(dim, n, args.quick, repeats)
             cases.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
             if not args.json:
                 print(f"dim={dim} N={n}: jaxcoh {row['jaxcoh_psps']:.3e} psps, "
                       f"jax-md soft sphere {row['jaxmd_softsphere_psps']:.3e} psps, "
@@ -328,8 +337,9 @@ def main(argv=None):
                           fraction=FRACTION, drag="stokes", gravity=True,
                           repeats=repeats, quick=args.quick))
     if args.profile:
+        only = set(args.variants.split(",")) if args.variants else None
         out["profile"] = profile(2 if 2 in dims else dims[0], 10_000, args.quick,
-                                 repeats)
+                                 repeats, only)
         if not args.json:
             for r in out["profile"]["rows"]:
                 print(r, flush=True)

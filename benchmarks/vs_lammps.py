@@ -11,7 +11,8 @@ Time steps:
   restitution at v >= 0.1 m/s); ``--lammps-scan`` reruns that scan (minutes).
 * jaxcoh: the largest dt of a ladder whose results agree with a 10x smaller dt on
   (1) binary head-on collisions (rebound ratio at 1 and 0.2 m/s within 1 %, stick at
-  0.05 m/s), (2) the settling velocity of a lone particle after 5 tau_p (1 %),
+  0.05 m/s), (2) the settling velocity of a lone particle after 5 tau_p (1 %; full
+  mode only: quick relies on (3)'s mean vz against the Stokes speed),
   (3) the N = 1000 box over 50 us: pair collisions, merges (10 %: chaotic
   trajectories, counts are statistical) and the mean vertical velocity at the end
   (5 % of the Stokes settling speed g tau_p).
@@ -64,6 +65,20 @@ def log(msg):
     print(msg, file=sys.stderr, flush=True)
 
 
+_RUNNERS = {}
+
+
+def run(config, params, state, n_steps, chunk_steps, record_every):
+    """``simulate.run`` with one compiled Runner per (config, chunk) (it compiles a
+    fresh Runner per call otherwise: ~1 min per call on the loaded 2-core box)."""
+    key = (config, chunk_steps, record_every)
+    if key not in _RUNNERS:
+        _RUNNERS[key] = simulate.Runner(config, chunk_steps, record_every)
+    return simulate.run(config, params, state, n_steps, nbrs=tp.allocate(config, state),
+                        chunk_steps=chunk_steps, record_every=record_every,
+                        progress=False, runner=_RUNNERS[key])
+
+
 def params3(**kw):
     base = dict(gravity=np.array([0.0, 0.0, -lc.GRAVITY]))
     base.update(kw)
@@ -98,8 +113,7 @@ def _binary(dt, v):
     vel = np.array([[v / 2, 0, 0], [-v / 2, 0, 0]])
     state = jc.init_state(config, params, pos, R, velocity=vel)
     n_steps = 4
-    res = simulate.run(config, params, state, n_steps, nbrs=tp.allocate(config, state),
-                       chunk_steps=n_steps, record_every=n_steps, progress=False)
+    res = run(config, params, state, n_steps, n_steps, n_steps)
     s = res.state
     alive = np.asarray(s.alive)
     if alive.sum() < 2:
@@ -116,8 +130,7 @@ def _settling(dt):
     params = params3()
     state = jc.init_state(config, params, np.array([[10e-6, 10e-6, 150e-6]]), R)
     n = max(1, int(round(5 * tau / dt)))
-    res = simulate.run(config, params, state, n, nbrs=tp.allocate(config, state),
-                       chunk_steps=n, record_every=n, progress=False)
+    res = run(config, params, state, n, n, n)
     return float(np.asarray(res.state.velocity)[0, 2]), n * dt
 
 
@@ -126,8 +139,7 @@ def _box_outcome(dt, n=1000, t_end=5e-5):
     steps = max(1, int(round(t_end / dt)))
     chunk = min(steps, 100)
     steps = int(math.ceil(steps / chunk) * chunk)
-    res = simulate.run(config, params, state, steps, nbrs=tp.allocate(config, state),
-                       chunk_steps=chunk, record_every=chunk, progress=False)
+    res = run(config, params, state, steps, chunk, chunk)
     s = res.state
     alive = np.asarray(s.alive)
     vz = float(np.mean(np.asarray(s.velocity)[alive, 2]))
@@ -136,7 +148,7 @@ def _box_outcome(dt, n=1000, t_end=5e-5):
                 wall_collisions=int(res.totals.wall_collisions))
 
 
-def jaxcoh_dt_scan(ladder):
+def jaxcoh_dt_scan(ladder, quick=False):
     """Largest dt of ``ladder`` agreeing with dt/10 on all three checks."""
     tau = lc.DENSITY * lc.DIAMETER**2 / (18 * lc.AIR_VISCOSITY)
     v_settle = lc.GRAVITY * tau * (1 - 1.2 / lc.DENSITY)
@@ -150,12 +162,13 @@ def jaxcoh_dt_scan(ladder):
             ef, mf = _binary(fine, v)
             row[f"binary_{v}"] = dict(coarse=ec, fine=ef, merged=[mc, mf])
             ok &= (mc == mf) and (mc or abs(ec - ef) <= 0.01 * abs(ef))
-        sc, _ = _settling(coarse)
-        sf, _ = _settling(fine)
-        row["settling_vz"] = dict(coarse=sc, fine=sf, stokes=-v_settle)
-        ok &= abs(sc - sf) <= 0.01 * abs(sf)
+        if not quick:
+            sc, _ = _settling(coarse)
+            sf, _ = _settling(fine)
+            row["settling_vz"] = dict(coarse=sc, fine=sf, stokes=-v_settle)
+            ok &= abs(sc - sf) <= 0.01 * abs(sf)
         bc, bf = _box_outcome(coarse), _box_outcome(fine)
-        row["box"] = dict(coarse=bc, fine=bf)
+        row["box"] = dict(coarse=bc, fine=bf, stokes_vz=-v_settle)
         for key in ("pair_collisions", "merges"):
             ok &= abs(bc[key] - bf[key]) <= 0.1 * max(bf[key], 10)
         ok &= abs(bc["mean_vz"] - bf["mean_vz"]) <= 0.05 * v_settle
@@ -211,8 +224,7 @@ def jaxcoh_bed(dt=1e-7, n_side=6, n_layers=6, volume_fraction=0.4, v_deposit=0.0
     state = jc.init_state(config, params, pos, R, velocity=vel)
     steps = int(round(t_end / dt))
     t0 = time.perf_counter()
-    res = simulate.run(config, params, state, steps, nbrs=tp.allocate(config, state),
-                       chunk_steps=500, record_every=500, progress=False)
+    res = run(config, params, state, steps, 500, 500)
     wall = time.perf_counter() - t0
     x = np.asarray(res.state.position)
     v = np.asarray(res.state.velocity)
@@ -267,7 +279,7 @@ def main(argv=None):
                                "LAMMPS_NOTES.md dt scan: 0.01 t_c(0.1 m/s)")
 
     ladder = [1e-6] if args.quick else [1e-7, 1e-6, 1e-5]
-    jaxcoh_dt, scan = jaxcoh_dt_scan(ladder)
+    jaxcoh_dt, scan = jaxcoh_dt_scan(ladder, args.quick)
     out["jaxcoh_dt_scan"] = scan
     if jaxcoh_dt is None:
         jaxcoh_dt = min(ladder) / 10
