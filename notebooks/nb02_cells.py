@@ -35,11 +35,11 @@ plt.rcParams.update({"figure.dpi": 72, "font.size": 9})
 from jaxcoh import ensemble, scenarios
 T0 = time.perf_counter()
 
-N = 16 if QUICK else 60
-SIDE = 120e-6 if QUICK else 240e-6
-N_STEPS = 100 if QUICK else 400
-HAMAKER = [0.5e-19, 4.5e-19] if QUICK else [0.5e-19, 1.5e-19, 4.5e-19, 13.5e-19]
-AIR = [0.0, 0.005] if QUICK else [0.0, 0.002, 0.005, 0.01]
+N = 16 if QUICK else 40
+SIDE = 120e-6 if QUICK else 200e-6
+N_STEPS = 100 if QUICK else 300
+HAMAKER = [0.5e-19, 4.5e-19] if QUICK else [0.5e-19, 1.5e-19, 4.5e-19]
+AIR = [0.0, 0.005] if QUICK else [0.0, 0.003, 0.01]
 SEEDS = [1] if QUICK else [1, 2]
 
 case = scenarios.load_case("demo").override(
