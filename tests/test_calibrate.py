@@ -1,6 +1,7 @@
 """Calibration: recovery, intervals, identifiability, gradient correctness (float64)."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import jax
@@ -154,7 +155,7 @@ def cohesive_system(capacity=4, gravity=False, seed=0):
 
 
 def theta_loss(cfg, p, s, n_steps):
-    """f(theta): theta = (e, kappa factor, velocity factor) -> scalar of the end state."""
+    """f(theta), theta = (e, kappa factor, velocity factor): a scalar of the end."""
     nbrs = jc.allocate(cfg, s)
     step = jc.make_step(cfg)
 
@@ -280,9 +281,8 @@ def test_cli_writes_report(tmp_path, capsys):
     assert "restitution" in out and "[" in out
     for f in ("fit.png", "fit.json", "fit.txt"):
         assert (tmp_path / "out" / f).stat().st_size > 0
-    lo, hi = cal.read_table(data)[0], None
-    assert lo["observable"] == "rebound_wall"
-    import json
+    meta, _ = cal.read_table(data)
+    assert meta["observable"] == "rebound_wall"
 
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())
     u = rep["uncertainty"]
