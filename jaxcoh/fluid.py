@@ -68,6 +68,76 @@ def path_curvature(v, lam, a, s):
     return 2.0 * _e2(lam * s)[..., None] * (a - lam[..., None] * v)
 
 
+# Series of H(c) = var(x | v) / (s2 s^2 c) of the OU increment (PHYSICS.md 14),
+# used at c < 0.5.
+_OU_H = (1.0 / 6.0, -1.0 / 60.0, 17.0 / 10080.0, -31.0 / 181440.0, 691.0 / 39916800.0,
+         -5461.0 / 3113510400.0, 929569.0 / 5230697472000.0)
+
+
+def _ou_h(c):
+    """(var_x - cov_xv^2 / var_v) / (s2 s^2 c) as a function of c = lam s (stable)."""
+    small = c < 0.5
+    cs = jnp.where(small, 1.0, c)
+    g = (2.0 * cs - 3.0 + 4.0 * jnp.exp(-cs) - jnp.exp(-2.0 * cs)) / cs**3
+    big = g - _e1(cs) ** 4 / (2.0 * _e1(2.0 * cs))
+    c2 = c * c
+    series = _OU_H[-1]
+    for coef in _OU_H[-2::-1]:
+        series = coef + c2 * series
+    return jnp.where(small, series, big)
+
+
+def ou_noise(lam, s, s2, xi1, xi2):
+    """Thermal (Ornstein-Uhlenbeck) increments of position and velocity over time s.
+
+    PHYSICS.md 14: with c = lam s, a = e^{-c} and s2 = kT/m,
+    var_v = s2 (1 - a^2), var_x = s2 (2 c - 3 + 4 a - a^2) / lam^2,
+    cov_xv = s2 (1 - a)^2 / lam, and the noise is
+    ``noise_v = sqrt(var_v) xi1``,
+    ``noise_x = cov_xv / sqrt(var_v) xi1 + sqrt(var_x - cov_xv^2 / var_v) xi2``,
+    added to the deterministic flight :func:`fly`. Written as
+    ``sqrt(s2 c) s [E1(c)^2 / sqrt(2 E1(2c)) xi1 + sqrt(H(c)) xi2]``, finite and
+    differentiable for c -> 0 (no drag: no noise) and c -> inf (diffusion,
+    var_x -> 2 D s with D = s2 / lam). lam, s, s2: (n,); xi1, xi2: (n, dim)
+    standard normals. Returns (noise_x, noise_v).
+    """
+    c = lam * s
+    q = s2 * c
+    ok = q > 0
+    amp = jnp.where(ok, jnp.sqrt(jnp.where(ok, q, 1.0)), 0.0)
+    sv = jnp.sqrt(2.0 * _e1(2.0 * c))
+    b = _e1(c) ** 2 / sv
+    h = jnp.sqrt(_ou_h(c))
+    noise_x = (amp * s)[..., None] * (b[..., None] * xi1 + h[..., None] * xi2)
+    noise_v = (amp * sv)[..., None] * xi1
+    return noise_x, noise_v
+
+
+def brownian_path(v, lam, a, s, noise_x):
+    """Slope u0 and curvature alpha of the in-step parabola of a Brownian particle.
+
+    The deterministic part interpolates the exact flight m(t) = v phi1(t) + a phi2(t)
+    at t = 0, s/2 and s (so for lam s -> 0 it is the exact ballistic path, and for
+    lam s >> 1 it does not overshoot by v s / 4 the way a parabola with slope v
+    would); the noise part ends at ``noise_x``, parabolic (weight E1(c)) in the
+    ballistic limit and linear (weight 1 - E1(c)) in the diffusive one. Returns
+    (u0, alpha), each (n, dim); ``p(t) = x + u0 t + alpha t^2 / 2`` ends at
+    ``fly(x, v, lam, a, s)[0] + noise_x``.
+    """
+    c = lam * s
+    e1h = _e1(0.5 * c)[..., None]
+    e2h = _e2(0.5 * c)[..., None]
+    push = a - lam[..., None] * v
+    u0 = v * e1h + (0.5 * s)[..., None] * (a * e2h - 0.5 * e1h**2 * push)
+    alpha = e1h**2 * push
+    w = _e1(c)[..., None]
+    pos = s > 0
+    ss = jnp.where(pos, s, 1.0)[..., None]
+    u0 = u0 + (lam * _e2(c))[..., None] * noise_x
+    alpha = alpha + jnp.where(pos[..., None], 2.0 * w * noise_x / (ss * ss), 0.0)
+    return u0, alpha
+
+
 def schiller_naumann(re):
     """Drag correction f(Re): 1 + 0.15 Re^0.687 (Re < 1000), else 0.44 Re / 24."""
     safe = jnp.where(re > 0, re, 1.0)

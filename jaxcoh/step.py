@@ -27,7 +27,7 @@ from jaxcoh import agglomerate, contact, fluid
 from jaxcoh.config import Config
 from jaxcoh.errors import Status
 from jaxcoh.neighbors import Neighbors
-from jaxcoh.params import Params
+from jaxcoh.params import BOLTZMANN, Params
 from jaxcoh.state import ParticleState
 
 INF = jnp.inf
@@ -128,6 +128,8 @@ class _Carry:
     merges_soft: jax.Array
     wall_impulse: jax.Array
     cohesive: jax.Array
+    xi: jax.Array | None = None  # Brownian: standard normals (2, n, dim) of the step
+    kt: jax.Array | None = None  # Brownian: k T (J)
 
     def replace(self, **kw):
         return dataclasses.replace(self, **kw)
@@ -148,13 +150,39 @@ def make_step(config: Config):
     def path(c: _Carry, alpha, t):
         """Position and exact velocity of every slot at absolute in-step time t."""
         s = jnp.maximum(t - c.tp, 0.0)
-        pos = c.x + c.v * s[:, None] + 0.5 * alpha * (s * s)[:, None]
+        pos = c.x + slope(c) * s[:, None] + 0.5 * alpha * (s * s)[:, None]
         phi1, _ = fluid.flight_factors(c.lam, s)
         vel = c.v * jnp.exp(-c.lam * s)[:, None] + c.acc * phi1[:, None]
+        if config.brownian:
+            vel = vel + thermal(c, s)[1]
         return pos, vel
 
     def curvature(c: _Carry):
+        if config.brownian:
+            return brownian_path(c)[1]
         return fluid.path_curvature(c.v, c.lam, c.acc, dt - c.tp)
+
+    def slope(c: _Carry):
+        """Initial slope of the in-step parabola (the velocity without Brownian)."""
+        if config.brownian:
+            return brownian_path(c)[0]
+        return c.v
+
+    def thermal(c: _Carry, s, idx=None):
+        """Brownian (noise_x, noise_v) over time s since each slot's last event.
+
+        After an event the rest of the step reuses the same standard normals for the
+        time left: exact for a slot without events, an approximation (the thermal
+        increment of a colliding body is not conditioned on its earlier part).
+        """
+        lam, mass, xi1, xi2 = c.lam, c.mass, c.xi[0], c.xi[1]
+        if idx is not None:
+            lam, mass, xi1, xi2 = lam[idx], mass[idx], xi1[idx], xi2[idx]
+        return fluid.ou_noise(lam, s, c.kt / mass, xi1, xi2)
+
+    def brownian_path(c: _Carry):
+        s = dt - c.tp
+        return fluid.brownian_path(c.v, c.lam, c.acc, s, thermal(c, s)[0])
 
     # ------------------------------------------------------------------ walls
     def wall_events(c: _Carry, alpha):
@@ -162,8 +190,9 @@ def make_step(config: Config):
         r = c.radius[:, None]
         smax = (dt - c.tp)[:, None]
         slack = c.v_rest[:, None]
-        lo = first_root(c.x - r, c.v, alpha, smax, slack, dt)
-        hi = first_root(box - r - c.x, -c.v, -alpha, smax, slack, dt)
+        u = slope(c)
+        lo = first_root(c.x - r, u, alpha, smax, slack, dt)
+        hi = first_root(box - r - c.x, -u, -alpha, smax, slack, dt)
         s_all = jnp.stack([lo, hi], axis=-1).reshape(n_slots, 2 * dim)
         s_all = jnp.where(c.alive[:, None], s_all, INF)
         which = jnp.argmin(s_all, axis=-1)
@@ -208,10 +237,11 @@ def make_step(config: Config):
         t0 = jnp.maximum(c.tp[pi], c.tp[pj])
         si = t0 - c.tp[pi]
         sj = t0 - c.tp[pj]
-        xi = c.x[pi] + c.v[pi] * si[:, None] + 0.5 * alpha[pi] * (si * si)[:, None]
-        xj = c.x[pj] + c.v[pj] * sj[:, None] + 0.5 * alpha[pj] * (sj * sj)[:, None]
+        u = slope(c)
+        xi = c.x[pi] + u[pi] * si[:, None] + 0.5 * alpha[pi] * (si * si)[:, None]
+        xj = c.x[pj] + u[pj] * sj[:, None] + 0.5 * alpha[pj] * (sj * sj)[:, None]
         d0 = xj - xi
-        d1 = (c.v[pj] + alpha[pj] * sj[:, None]) - (c.v[pi] + alpha[pi] * si[:, None])
+        d1 = (u[pj] + alpha[pj] * sj[:, None]) - (u[pi] + alpha[pi] * si[:, None])
         d2 = alpha[pj] - alpha[pi]
         reach = c.radius[pi] + c.radius[pj]
         dist = contact.safe_norm(d0)
@@ -239,12 +269,16 @@ def make_step(config: Config):
     def apply_pairs(params: Params, c: _Carry, alpha, pi, pj, t_pair, accept, t_abs):
         t = jnp.where(accept, t_pair, jnp.maximum(c.tp[pi], c.tp[pj]))
         # Positions and velocities of both bodies at impact.
+        u = slope(c)
+
         def at(idx):
             s = t - c.tp[idx]
-            pos = c.x[idx] + c.v[idx] * s[:, None] + 0.5 * alpha[idx] * (s * s)[:, None]
+            pos = c.x[idx] + u[idx] * s[:, None] + 0.5 * alpha[idx] * (s * s)[:, None]
             phi1, _ = fluid.flight_factors(c.lam[idx], s)
             vel = c.v[idx] * jnp.exp(-c.lam[idx] * s)[:, None] + c.acc[idx] * phi1[:,
                                                                                  None]
+            if config.brownian:
+                vel = vel + thermal(c, s, idx)[1]
             return pos, vel
 
         xi, vi = at(pi)
@@ -384,6 +418,18 @@ def make_step(config: Config):
             wall_impulse=jnp.zeros((dim,), x0.dtype),
             cohesive=jnp.zeros_like(state.radius),
         )
+        if config.brownian:
+            # Thermal forcing (PHYSICS.md 14): fresh normals from the carried key
+            # (reparameterised: differentiable in the temperature). The resting-speed
+            # scale leaves out the thermal velocity, so only the pressing
+            # acceleration a - lam u of a body moving with the air sets it.
+            key, sub = jax.random.split(jax.random.wrap_key_data(state.key))
+            c = c.replace(
+                xi=jax.random.normal(sub, (2, n_slots, dim), x0.dtype),
+                kt=BOLTZMANN * params.temperature,
+                v_rest=config.rest_factor * dt * contact.safe_norm(
+                    jax.lax.stop_gradient(acc - lam[:, None] * fluid.fluid_velocity(
+                        config, params, x0, state.time))))
 
         # Candidate pairs: those that can touch within the step (one pass).
         pad = jnp.full((1,), n_slots, nbrs.idx.dtype)  # never empty
@@ -394,6 +440,8 @@ def make_step(config: Config):
         jj = jnp.where(listed, jj, 0)
         alpha0 = jax.lax.stop_gradient(curvature(c))
         speed = contact.safe_norm(jax.lax.stop_gradient(v0))
+        if config.brownian:  # the in-step path starts with slope u0, not v
+            speed = contact.safe_norm(jax.lax.stop_gradient(slope(c)))
         reach = 2.0 * speed * dt + 0.5 * contact.safe_norm(alpha0) * dt * dt
         xs = jax.lax.stop_gradient(x0)
         gap = contact.safe_norm(xs[jj] - xs[ii]) - state.radius[ii] - state.radius[jj]
@@ -417,6 +465,9 @@ def make_step(config: Config):
             c)
 
         xf, vf = fluid.fly(c.x, c.v, c.lam, c.acc, dt - c.tp)
+        if config.brownian:
+            noise_x, noise_v = thermal(c, dt - c.tp)
+            xf, vf = xf + noise_x, vf + noise_v
         xf = jnp.where(c.alive[:, None], xf, c.x)
         vf = jnp.where(c.alive[:, None], vf, 0.0)
         xf, n_over, max_over = _project(xf, c.radius, c.mass, c.alive, pi, pj, pvalid)
@@ -445,6 +496,8 @@ def make_step(config: Config):
             radius=c.radius, mass=c.mass, alive=c.alive, n_primary=c.n_primary,
             time=state.time + dt,
         )
+        if config.brownian:
+            new_state = new_state.replace(key=jax.random.key_data(key))
         info = StepInfo(
             status=status,
             pair_collisions=c.pair_collisions,
