@@ -646,7 +646,8 @@ def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
 
 def _slope(ns, ts):
     """Least-squares slope of log t against log N."""
-    return float(np.polyfit(np.log(np.asarray(ns, float)), np.log(np.asarray(ts)), 1)[0])
+    logn = np.log(np.asarray(ns, float))
+    return float(np.polyfit(logn, np.log(np.asarray(ts)), 1)[0])
 
 
 def benchmark(quick=False, scaling=None, repeats=3, log=print):

@@ -133,7 +133,8 @@ def jaxcoh_runner(config, params, state, nbrs, k):
 
 def jaxmd_runner(config, params, state, nbrs, k, dt=None):
     """jax-md soft-sphere NVE over the same particles and the same neighbour list."""
-    from jax_md import energy, simulate as md_sim, space
+    from jax_md import energy, space
+    from jax_md import simulate as md_sim
 
     dt = dt or config.dt
     displacement, shift = space.free()

@@ -3,7 +3,7 @@
 The physical case (both codes): N 1-um TiO2 spheres (rho = 4230 kg/m^3, E = 230 GPa,
 nu = 0.27, mu_f = 0.3) on a jittered lattice at 5 % volume fraction in a closed cube,
 Gaussian velocities of rms 0.1 m/s per component, gravity -z, Stokes drag in still
-air, cohesion from A = 1.5e-19 J, D_c = 0.4 nm (LAMMPS: JKR with gamma = A/(24 pi D_c^2),
+air, cohesion from A = 1.5e-19 J, D_c = 0.4 nm (LAMMPS: JKR, gamma = A/(24 pi D_c^2),
 see LAMMPS_NOTES.md), non-cohesive walls, e = 0.9.
 
 Time steps:
@@ -49,7 +49,6 @@ import time
 
 sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
-import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 import jaxcoh as jc  # noqa: E402

@@ -49,7 +49,8 @@ def test_seed_reference_agrees_with_jaxcoh():
     frames = np.asarray(frames)
     assert int(total.status) == 0
     # same events
-    assert ref["n_collisions"] >= 2 and ref["n_wall_collisions"] >= 2, "the case must exercise pair collisions"
+    assert ref["n_collisions"] >= 2 and ref["n_wall_collisions"] >= 2, (
+        "the case must exercise pair and wall collisions")
     assert int(total.pair_collisions) == ref["n_collisions"]
     assert int(total.wall_collisions) == ref["n_wall_collisions"]
     assert int(total.merges) == ref["n_merges"] == 0
