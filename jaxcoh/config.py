@@ -55,7 +55,8 @@ class Config:
         events accepted in time-of-impact order).
       wall_rounds: extra wall-only rounds after the pair rounds.
       pair_capacity: size of the buffer of pairs that can touch within one step;
-        0 picks ``max(64, capacity // 2)``. Overflow is a status bit.
+        0 picks ``max(64, 2 capacity)`` (at most all pairs), enough for dense,
+        touching packings. Overflow is a status bit (``run`` grows it).
       rest_factor: a contact whose approach speed is below ``rest_factor * |a_n| * dt``
         (a_n: the normal acceleration pressing it on) is resting: it is made
         inelastic and the pressing acceleration is carried by the contact.
@@ -152,7 +153,7 @@ class Config:
         if self.pair_capacity:
             return self.pair_capacity
         n = self.capacity
-        return max(min(64, n * (n - 1) // 2), n // 2, 1)
+        return max(min(max(64, 2 * n), n * (n - 1) // 2), 1)
 
     def replace(self, **changes) -> Config:
         """A copy with some fields changed (validated again)."""

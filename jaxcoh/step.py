@@ -302,8 +302,13 @@ def make_step(config: Config):
             stick = margin >= 0
         soft = contact.relaxed_stick(params, margin)
         merge = accept & stick & config.merge & (config.criterion != "none")
-        # Without a merge the cohesive impulse can at most stop the separation.
-        j_c_applied = jnp.minimum(j_c, e * m_eff * v_n)
+        # Without a merge the cohesive impulse can at most stop the separation. Under
+        # the Zhou-Li criterion the K&H impulse is not stacked on it (PHYSICS.md 5):
+        # a pair with beta <= 1 separates with its restitution.
+        if config.criterion == "zhou_li":
+            j_c_applied = jnp.zeros_like(j_c)
+        else:
+            j_c_applied = jnp.minimum(j_c, e * m_eff * v_n)
         g_c = g + ri[:, None] * contact.cross_wn(wi, n) + rj[:, None] * \
             contact.cross_wn(wj, n)
         j = contact.impulse(n, g_c, v_n, m_eff, e, params.friction, j_c_applied,
@@ -470,6 +475,7 @@ def make_step(config: Config):
             xf, vf = xf + noise_x, vf + noise_v
         xf = jnp.where(c.alive[:, None], xf, c.x)
         vf = jnp.where(c.alive[:, None], vf, 0.0)
+        outside = c.alive[:, None] & ((xf < 0) | (xf > box))
         xf, n_over, max_over = _project(xf, c.radius, c.mass, c.alive, pi, pj, pvalid)
         vf, j_wall_r, j_pair_r = _rest(xf, vf, c.radius, c.mass, c.alive, c.v_rest, pi,
                                        pj, pvalid)
@@ -488,7 +494,6 @@ def make_step(config: Config):
                                 int(Status.CUTOFF_TOO_SMALL), 0)
         finite = jnp.all(jnp.isfinite(xf)) & jnp.all(jnp.isfinite(vf))
         status |= jnp.where(finite, 0, int(Status.NONFINITE))
-        outside = c.alive[:, None] & ((xf < 0) | (xf > box))
         status |= jnp.where(jnp.any(outside), int(Status.OUTSIDE_BOX), 0)
 
         new_state = state.replace(
@@ -583,7 +588,10 @@ def make_step(config: Config):
         Without it a stack sinks by g dt^2 / 2 per step and every resting contact
         costs a collision round.
         """
-        n, touch, lo, hi = _contacts(c.x, c.radius, c.alive, c.v_rest, pi, pj, pvalid)
+        # Only bodies actually in contact carry each other (no slack: a body resting a
+        # hair above the floor falls onto it instead of hovering).
+        n, touch, lo, hi = _contacts(c.x, c.radius, c.alive, 0.0 * c.v_rest, pi, pj,
+                                     pvalid)
         v_n = _dot(n, c.v[pi] - c.v[pj])
         touch = touch & (jnp.abs(v_n) <= c.v_rest[pi] + c.v_rest[pj])
         slow = jnp.abs(c.v) <= c.v_rest[:, None]

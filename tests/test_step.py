@@ -1,0 +1,267 @@
+"""The step as a whole: neighbours, jit/vmap/recompilation, dense boxes, piles,
+finite-difference gradients through multi-particle collisions (issue: core engine)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcoh as jc
+from jaxcoh import initial
+from jaxcoh import neighbors as nb
+from jaxcoh.simulate import rollout
+from jaxcoh.step import kinetic_energy, total_momentum
+from tests._util import compiled_rollout, no_fluid
+
+
+# ---------------------------------------------------------------- neighbour lists
+@pytest.mark.parametrize("dim", [2, 3])
+def test_neighbour_candidates_equal_brute_force(dim):
+    n = 600
+    box = (1.0,) * dim
+    r = np.full(n, 0.004)
+    pos = initial.place(r, box, rng=dim)
+    cfg = jc.Config(dim=dim, box=box, dt=1e-3, capacity=n)
+    p = jc.Params.tio2(dim=dim)
+    st = jc.init_state(cfg, p, pos, r)
+    lst = jc.allocate(cfg, st, cutoff=0.05, skin=0.02)
+    assert not lst.all_pairs
+    listed = nb.listed_pairs(lst)
+    # jax-md lists exactly the pairs within cutoff + skin at build time.
+    assert listed == nb.brute_force_pairs(pos, 0.05 + 0.02)
+    assert nb.brute_force_pairs(pos, 0.05) <= listed
+    # After moving every particle by less than skin / 2 the list stays valid.
+    rng = np.random.default_rng(0)
+    moved = pos + rng.uniform(-1, 1, pos.shape) * 0.004
+    upd = jax.jit(lambda l, x: l.update(x))(lst, jnp.asarray(moved))
+    assert nb.brute_force_pairs(moved, 0.05) <= nb.listed_pairs(upd)
+
+
+# ---------------------------------------------------------------- a shared small box
+def _small_box(seed=0, n=8, dim=2, e=0.8, friction=0.3, gravity=True, cohesion="none",
+               drag="none"):
+    box = (0.2,) * dim
+    cfg = jc.Config(dim=dim, box=box, dt=2e-3, capacity=n, drag=drag,
+                    cohesion=cohesion, criterion="none")
+    p = no_fluid(dim=dim, gravity=gravity, restitution=e, friction=friction)
+    rng = np.random.default_rng(seed)
+    r = rng.uniform(0.008, 0.012, n)
+    pos = initial.place(r, box, rng=seed)
+    vel = rng.normal(0, 0.5, (n, dim))
+    st = jc.init_state(cfg, p, pos, r, velocity=vel)
+    return cfg, p, st
+
+
+def test_jit_equals_no_jit():
+    cfg, p, st = _small_box()
+    lst = jc.allocate(cfg, st)
+    step = jc.make_step(cfg)
+    s_jit, n_jit = st, lst
+    s_raw, n_raw = st, lst
+    jstep = jax.jit(step)
+    for _ in range(3):
+        s_jit, n_jit, i_jit = jstep(p, s_jit, n_jit)
+    with jax.disable_jit():
+        for _ in range(3):
+            s_raw, n_raw, i_raw = step(p, s_raw, n_raw)
+    np.testing.assert_allclose(np.asarray(s_raw.position), np.asarray(s_jit.position),
+                               rtol=0, atol=1e-13)
+    np.testing.assert_allclose(np.asarray(s_raw.velocity), np.asarray(s_jit.velocity),
+                               rtol=0, atol=1e-11)
+
+
+def test_vmap_over_params_equals_loop_and_no_recompile():
+    cfg, p, st = _small_box(seed=1)
+    lst = jc.allocate(cfg, st)
+    f = compiled_rollout(cfg, 50)
+    es = jnp.array([0.3, 0.6, 0.95])
+    batch = p.replace(restitution=es)
+    axes = jax.tree.map(lambda _: None, p).replace(restitution=0)
+    vf = jax.jit(jax.vmap(lambda q: f(q, st, lst)[0].velocity, in_axes=(axes,)))
+    out = np.asarray(vf(batch))
+    loop = [np.asarray(f(p.replace(restitution=e), st, lst)[0].velocity) for e in es]
+    np.testing.assert_allclose(out, np.stack(loop), atol=1e-12)
+    assert not np.allclose(loop[0], loop[2])  # the parameter really matters here
+    # New parameter values do not recompile (params are arrays, not static).
+    before = f._cache_size()
+    f64 = p.restitution.dtype
+    f(p.replace(restitution=jnp.asarray(0.5, f64), friction=jnp.asarray(0.1, f64)), st,
+      lst)
+    assert f._cache_size() == before
+
+
+# ---------------------------------------------------------------- dense random box
+def test_dense_box_invariants():
+    """2-D, 2000 particles (area fraction 0.3), no gravity or drag, e = 0.9, 2000 steps:
+    nobody leaves the box, momentum changes only by the wall impulses the step reports,
+    kinetic energy never rises. Overlaps (collisions left when the rounds run out) are
+    rare (< 1 % of collisions) and never deeper than 3 rms travels in one step."""
+    n, dim = 2000, 2
+    box = (1.0, 1.0)
+    r = np.full(n, np.sqrt(0.3 / (n * np.pi)))
+    pos = initial.place(r, box, rng=3)
+    rng = np.random.default_rng(3)
+    vel = rng.normal(0.0, 1.0, (n, dim))
+    cfg = jc.Config(dim=dim, box=box, dt=2e-4, capacity=n, drag="none",
+                    cohesion="none", criterion="none")
+    p = no_fluid(gravity=False, restitution=0.9, friction=0.2)
+    st = jc.init_state(cfg, p, pos, r, velocity=vel)
+
+    def observe(s, tot):
+        return (total_momentum(s), tot.wall_impulse, kinetic_energy(s), tot.max_overlap,
+                tot.pair_collisions, tot.status)
+
+    lst = jc.allocate(cfg, st)
+    steps, every = 2000, 20
+    _, _, tot, (mom, wimp, ke, over, coll, status) = jax.jit(
+        lambda s, l: rollout(jc.make_step(cfg), p, s, l, steps, every, observe)
+    )(st, lst)
+    mom, wimp, ke = np.asarray(mom), np.asarray(wimp), np.asarray(ke)
+    assert int(tot.status) == 0, jc.errors.describe_status(int(tot.status))
+    assert int(tot.pair_collisions) > 10 * n  # a really colliding system
+    p0 = np.asarray(total_momentum(st))
+    scale = float(np.sum(np.asarray(st.mass)[:, None] * np.abs(vel)))
+    np.testing.assert_allclose(mom - p0, wimp, atol=1e-10 * scale)
+    assert np.all(np.diff(np.concatenate([[float(kinetic_energy(st))], ke])) <= 1e-12 *
+                  ke.max())
+    travel = 3.0 * 1.0 * cfg.dt / (2 * r[0])  # 3 rms speeds x dt over r_i + r_j
+    assert float(tot.max_overlap) < travel
+    assert int(tot.overlaps) < 0.01 * int(tot.pair_collisions)
+
+
+def test_dense_box_stays_inside():
+    n, dim = 1000, 3
+    box = (0.5, 0.5, 0.5)
+    r = np.full(n, 0.01)
+    pos = initial.place(r, box, rng=5)
+    vel = np.random.default_rng(5).normal(0.0, 2.0, (n, dim))
+    cfg = jc.Config(dim=dim, box=box, dt=5e-4, capacity=n, drag="none",
+                    cohesion="none", criterion="none")
+    p = no_fluid(dim=3, gravity=True, restitution=0.95, friction=0.3)
+    st = jc.init_state(cfg, p, pos, r, velocity=vel)
+    res = jc.simulate.run(cfg, p, st, 1000, chunk_steps=500, record_every=0)
+    x = np.asarray(res.state.position)
+    assert np.all(x - r[:, None] >= -1e-9) and np.all(x + r[:, None] <= 0.5 + 1e-9)
+    assert res.totals.pair_collisions > n
+
+
+# ---------------------------------------------------------------- resting piles
+@pytest.mark.parametrize("depth", [1, 3, 5])
+def test_stack_rests_without_sinking(depth):
+    """A column of `depth` spheres in a channel 2.2 r wide settles and then stays at
+    rest for 1e4 steps: no jitter (zero velocity), no sinking (< 1e-5 r)."""
+    r, e = 0.01, 0.5
+    cfg = jc.Config(dim=2, box=(2.2 * r, 0.3), dt=1e-3, capacity=5, drag="none",
+                    cohesion="none", criterion="none")
+    p = no_fluid(restitution=e, friction=0.3)
+    pos = [[1.1 * r, r + 2.0 * r * k + 0.002 * k] for k in range(depth)]
+    st = jc.init_state(cfg, p, pos, r)
+    lst = jc.allocate(cfg, st)
+    f = compiled_rollout(cfg, 2000)
+    s, _, _ = f(p, st, lst)  # settle
+    y_settled = np.asarray(s.position)[:depth, 1]
+    for _ in range(5):  # 1e4 steps at rest
+        s, tot, _ = f(p, s, lst)
+    y = np.asarray(s.position)[:depth, 1]
+    np.testing.assert_allclose(y, r * (1 + 2 * np.arange(depth)), atol=1e-5 * r)
+    np.testing.assert_allclose(y, y_settled, atol=1e-7 * r)
+    assert np.abs(np.asarray(s.velocity)[:depth]).max() < 1e-12
+    assert int(tot.status) == 0
+
+
+def test_pile_settles_and_stays():
+    """12 spheres dropped into a 2-D bin settle under gravity (e = 0.5) and stay for
+    1e4 steps: heights do not sink (no overlap beyond 0.2 %, no centre below r)."""
+    n, r = 12, 0.01
+    cfg = jc.Config(dim=2, box=(0.13, 0.5), dt=1e-3, capacity=n, drag="none",
+                    cohesion="none", criterion="none")
+    p = no_fluid(restitution=0.5, friction=0.3)
+    rng = np.random.default_rng(0)
+    pos = np.array([[0.02 + 0.03 * (k % 3) + 0.002 * rng.random(), 0.03 + 0.025 *
+                     (k // 3)] for k in range(n)])
+    st = jc.init_state(cfg, p, pos, r)
+    lst = jc.allocate(cfg, st)
+    f = compiled_rollout(cfg, 2000)
+    s, _, _ = f(p, st, lst)
+    y0 = np.asarray(s.position)
+    ke = []
+    for _ in range(5):
+        s, tot, _ = f(p, s, lst)
+        ke.append(float(kinetic_energy(s)))
+        assert float(tot.max_overlap) < 2e-3
+    x = np.asarray(s.position)
+    assert np.all(x[:, 1] >= r * (1 - 1e-9))
+    assert np.abs(x - y0).max() < 1e-3 * r  # the pile has not moved (nor sunk)
+    pe = float(np.sum(np.asarray(s.mass) * 9.81 * x[:, 1]))
+    assert max(ke) < 1e-3 * pe  # residual motion is tiny compared to the pile's weight
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n)
+    assert d.min() > 2 * r * (1 - 2e-3)
+
+
+def test_cohesion_with_restitution_never_nan():
+    """Slow cohesive contacts (J_c ~ v^-1/5 diverges at v -> 0) with merges off."""
+    n = 16
+    box = (40e-6, 40e-6)
+    cfg = jc.Config(dim=2, box=box, dt=1e-4, capacity=n, cohesion="consistent",
+                    criterion="none")
+    p = jc.Params.tio2(dim=2)
+    r = np.full(n, 1e-6)
+    pos = initial.place(r, box, rng=2)
+    vel = np.random.default_rng(2).normal(0, 0.05, (n, 2))
+    st = jc.init_state(cfg, p, pos, r, velocity=vel)
+    res = jc.simulate.run(cfg, p, st, 2000, chunk_steps=500, record_every=0)
+    assert np.all(np.isfinite(np.asarray(res.state.position)))
+    assert np.all(np.isfinite(np.asarray(res.state.velocity)))
+    assert int(res.totals.pair_collisions) > 0
+    assert int(res.totals.status) == 0
+
+
+# ---------------------------------------------------------------- FD gradients
+def test_autodiff_equals_finite_differences_multi_particle():
+    """d(final positions)/d(e, A, D_c, x0) of a 5-particle cohesive run (gravity, drag,
+    friction, no merging) equals central differences where the events are unchanged."""
+    n, dim = 5, 2
+    box = (60e-6, 60e-6)
+    cfg = jc.Config(dim=dim, box=box, dt=2e-5, capacity=n, cohesion="consistent",
+                    criterion="none")
+    base = jc.Params.tio2(dim=2, restitution=0.7, friction=0.2)
+    r = np.array([3e-6, 4e-6, 3.5e-6, 5e-6, 4.5e-6])
+    pos = np.array([[10e-6, 30e-6], [22e-6, 31e-6], [34e-6, 29e-6], [46e-6, 30.5e-6],
+                    [28e-6, 45e-6]])
+    vel = 0.15 * np.array([[1.0, 0.1], [-0.6, 0.0], [0.5, -0.2], [-1.0, 0.05],
+                           [0.0, -0.8]])
+    st = jc.init_state(cfg, base, pos, r, velocity=vel)
+    lst = jc.allocate(cfg, st)
+    step = jc.make_step(cfg)
+    steps = 100
+
+    def run(theta):
+        e, log_a, log_dc, dx = theta[0], theta[1], theta[2], theta[3]
+        p = base.replace(restitution=e, hamaker=jnp.exp(log_a),
+                         contact_distance=jnp.exp(log_dc))
+        s = st.replace(position=st.position.at[0, 0].add(dx))
+        s, _, tot, _ = rollout(step, p, s, lst, steps)
+        return s.position, tot.pair_collisions, tot.wall_collisions
+
+    def loss(theta):
+        x = run(theta)[0]
+        return jnp.sum(x[:, 0] * jnp.arange(1, n + 1)) * 1e4 + jnp.sum(x[:, 1]) * 1e4
+
+    theta0 = jnp.array([0.7, np.log(1.5e-19), np.log(0.4e-9), 0.0])
+    counts0 = jax.jit(run)(theta0)[1:]
+    assert int(counts0[0]) >= 3  # several pair collisions inside the horizon
+    g = np.asarray(jax.jit(jax.grad(loss))(theta0))
+    floss = jax.jit(loss)
+    frun = jax.jit(run)
+    hs = [1e-6, 1e-6, 1e-6, 1e-11]
+    for k, h in enumerate(hs):
+        d = np.zeros(4)
+        d[k] = h
+        up, dn = theta0 + d, theta0 - d
+        assert [int(c) for c in frun(up)[1:]] == [int(c) for c in counts0]
+        assert [int(c) for c in frun(dn)[1:]] == [int(c) for c in counts0]
+        fd = (float(floss(up)) - float(floss(dn))) / (2 * h)
+        assert g[k] == pytest.approx(fd, rel=1e-6, abs=1e-9 * abs(g).max()), k
+    # Identifiability (PHYSICS.md 12): d/dlnD_c = -2 d/dlnA.
+    assert g[2] == pytest.approx(-2 * g[1], rel=1e-9)
+    assert abs(g[1]) > 0
