@@ -74,7 +74,8 @@ def log_cohesive_impulse(config: Config, params: Params, m1, m2, r1, r2, v_n):
     """
     v = jnp.maximum(v_n, config.v_min)
     e_star = params.effective_modulus
-    log_a_over_d2 = jnp.log(params.hamaker) - 2.0 * jnp.log(params.contact_distance)
+    # ln(A / D_c^2) from the ratio itself: (A, D_c) -> (4A, 2D_c) is then bit-exact.
+    log_a_over_d2 = jnp.log(params.hamaker / params.contact_distance**2)
     if config.cohesion == "seed_literal":
         m = 0.5 * (m1 + m2)
         r = 0.5 * (r1 + r2)
@@ -109,7 +110,7 @@ def log_zhou_li_beta(config: Config, params: Params, m1, m2, r1, r2, v_n):
     v = jnp.maximum(v_n, config.v_min)
     m_eff = reduced(m1, m2)
     r_eff = reduced(r1, r2)
-    log_fc = (jnp.log(params.hamaker) - 2.0 * jnp.log(params.contact_distance)
+    log_fc = (jnp.log(params.hamaker / params.contact_distance**2)
               + jnp.log(r_eff) - math.log(6.0))
     log_k = math.log(4.0 / 3.0) + jnp.log(params.effective_modulus) + 0.5 * jnp.log(r_eff)
     log_fmax = 0.4 * log_k + 0.6 * (math.log(1.25) + jnp.log(m_eff) + 2.0 * jnp.log(v))

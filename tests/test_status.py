@@ -1,0 +1,102 @@
+"""Every status bit has a test that sets it and one that does not; the host driver
+turns bits into typed errors or recovers (neighbour growth)."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcoh as jc
+from jaxcoh.errors import Status
+from tests._util import no_fluid
+
+# One set-up: 8 spheres (r = 1 cm) in a 1 m box, an explicit cutoff, 1 ms steps.
+CFG = jc.Config(dim=2, box=(1.0, 1.0), dt=1e-3, capacity=8, drag="none",
+                cohesion="none", criterion="none", cutoff=0.06, skin=0.02)
+P = no_fluid(gravity=False, restitution=0.9)
+R = 0.01
+SPREAD = np.array([[0.1 + 0.11 * k, 0.5] for k in range(8)])
+
+
+def _step():
+    return jax.jit(jc.make_step(CFG))
+
+
+def _status(state, nbrs, params=P, n=1):
+    step = _step()
+    total = 0
+    for _ in range(n):
+        state, nbrs, info = step(params, state, nbrs)
+        total |= int(info.status)
+    return Status(total)
+
+
+def test_no_bit_in_a_clean_run():
+    st = jc.init_state(CFG, P, SPREAD, R, velocity=np.full((8, 2), 0.1))
+    assert _status(st, jc.allocate(CFG, st), n=5) == Status.OK
+
+
+def test_neighbor_overflow_bit():
+    st = jc.init_state(CFG, P, SPREAD, R)
+    lst = jc.allocate(CFG, st, capacity_multiplier=1.0, extra_capacity=0)
+    packed = np.array([[0.5 + 0.021 * (k % 4), 0.5 + 0.021 * (k // 4)] for k in range(8)])
+    st2 = jc.init_state(CFG, P, packed, R)
+    assert Status.NEIGHBOR_OVERFLOW in _status(st2, lst)
+    # A list allocated for the packed state has room: no bit.
+    assert Status.NEIGHBOR_OVERFLOW not in _status(st2, jc.allocate(CFG, st2))
+
+
+def test_cutoff_too_small_bit():
+    st = jc.init_state(CFG, P, SPREAD, R)
+    lst = jc.allocate(CFG, st)
+    fast = st.replace(velocity=st.velocity.at[0, 0].set(30.0))  # 3 cm per step
+    assert Status.CUTOFF_TOO_SMALL in _status(fast, lst)
+    assert Status.CUTOFF_TOO_SMALL not in _status(st, lst)
+
+
+def test_nonfinite_bit_and_error():
+    st = jc.init_state(CFG, P, SPREAD, R, velocity=np.full((8, 2), 0.1))
+    bad = P.replace(gravity=jnp.array([0.0, jnp.nan]))
+    assert Status.NONFINITE in _status(st, jc.allocate(CFG, st), params=bad)
+    with pytest.raises(jc.SimulationError, match="non-finite"):
+        jc.simulate.run(CFG, bad, st, 10, chunk_steps=10, record_every=0,
+                        validate=False)
+    with pytest.raises(jc.ConfigError, match="gravity"):
+        bad.validate()
+
+
+def test_outside_box_bit_and_error():
+    pos = SPREAD.copy()
+    pos[3] = [1.5, 0.5]
+    st = jc.init_state(CFG, P, pos, R, check=False)
+    assert Status.OUTSIDE_BOX in _status(st, jc.allocate(CFG, st))
+    with pytest.raises(jc.ConfigError, match="outside the box"):
+        jc.init_state(CFG, P, pos, R)
+
+
+def test_pair_overflow_bit_and_recovery():
+    cfg = CFG.replace(pair_capacity=1)
+    packed = np.array([[0.3 + 0.0205 * k, 0.5] for k in range(8)])
+    vel = np.zeros((8, 2))
+    vel[::2, 0] = 1.0
+    st = jc.init_state(cfg, P, packed, R, velocity=vel)
+    step = jax.jit(jc.make_step(cfg))
+    _, _, info = step(P, st, jc.allocate(cfg, st))
+    assert Status.PAIR_OVERFLOW in Status(int(info.status))
+    assert int(info.candidates) > 1
+    res = jc.simulate.run(cfg, P, st, 20, chunk_steps=10, record_every=0)
+    assert res.reallocations >= 1
+    assert Status(int(res.totals.status)) == Status.OK
+
+
+def test_run_recovers_from_neighbour_overflow():
+    st = jc.init_state(CFG, P, SPREAD, R)
+    lst = jc.allocate(CFG, st, capacity_multiplier=1.0, extra_capacity=0)
+    packed = np.array([[0.5 + 0.021 * (k % 4), 0.5 + 0.021 * (k // 4)] for k in range(8)])
+    st2 = jc.init_state(CFG, P, packed, R)
+    res = jc.simulate.run(CFG, P, st2, 20, nbrs=lst, chunk_steps=10, record_every=0)
+    assert res.reallocations >= 1
+    assert Status(int(res.totals.status)) == Status.OK
+    with pytest.raises(jc.NeighborListOverflow, match="reallocations"):
+        jc.simulate.run(CFG, P, st2, 20, nbrs=lst, chunk_steps=10, record_every=0,
+                        max_reallocations=0)
