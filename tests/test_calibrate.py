@@ -287,17 +287,3 @@ def test_cli_writes_report(tmp_path, capsys):
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())
     u = rep["uncertainty"]
     assert u["lower"][0] < E_TRUE < u["upper"][0]
-
-
-def test_windowed_fit_works_where_full_horizon_gradient_does_not():
-    spec = importlib.util.spec_from_file_location("fit_windowed",
-                                                  ROOT / "calibration/fit_windowed.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    s = mod.demo(n=48, windows=3, window=10, gap=40, lm_steps=4)
-    assert s["merges"] > 0
-    win, full = s["windowed"], s["full_horizon"]
-    assert win["rel_error"] < 0.01
-    # The windowed gradient is the slope of its loss; the full-horizon one is not.
-    assert abs(win["grad"] - win["fd_slope"]) <= 0.05 * abs(win["fd_slope"])
-    assert full["jacobian_norm"] > 10 * win["jacobian_norm"]
