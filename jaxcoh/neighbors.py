@@ -95,10 +95,13 @@ def allocate(
     if extra_capacity is None:
         extra_capacity = 1
     box = np.asarray(config.box, dtype=np.float64)
-    cutoff = float(cutoff or config.cutoff or required_cutoff(config, state))
+    chosen = cutoff or config.cutoff
+    cutoff = float(chosen or required_cutoff(config, state))
     skin = float(skin or config.skin or 0.5 * cutoff)
     diag = float(np.linalg.norm(box))
-    all_pairs = cutoff + skin >= diag
+    # Up to SMALL slots every pair is listed (at most ~2000 pairs): no cutoff to
+    # outgrow, however fast the bodies or large the agglomerates become.
+    all_pairs = cutoff + skin >= diag or (chosen is None and config.capacity <= SMALL)
     if all_pairs:
         cutoff = diag * 1.001
         skin = 0.0
@@ -120,6 +123,7 @@ def allocate(
 
 
 _CELL_FNS: dict = {}
+SMALL = 64
 
 
 @functools.lru_cache(maxsize=64)

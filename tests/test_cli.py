@@ -5,6 +5,7 @@ import sys
 
 import pytest
 
+import jaxcoh as jc
 from jaxcoh import cli
 
 pytestmark = pytest.mark.filterwarnings(
@@ -78,6 +79,8 @@ def test_calibrate_hook(capsys, tmp_path, monkeypatch):
     fake.calibrate_cli = lambda case, data, fit, out: calls.append(
         (case, data, fit, out)) or 0
     monkeypatch.setitem(sys.modules, "jaxcoh.calibrate", fake)
+    # `from jaxcoh import calibrate` reads the package attribute once imported.
+    monkeypatch.setattr(jc, "calibrate", fake, raising=False)
     status, _, _ = run_main(capsys, "calibrate", "c.toml", "d.csv", "--fit",
                             "e,hamaker,contact_distance", "--out", "o")
     assert status == 0
@@ -86,6 +89,7 @@ def test_calibrate_hook(capsys, tmp_path, monkeypatch):
 
 def test_calibrate_missing_module_is_one_line(capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "jaxcoh.calibrate", None)  # import fails
+    monkeypatch.delattr(jc, "calibrate", raising=False)
     status, _, err = run_main(capsys, "calibrate", "c.toml", "d.csv")
     assert status == 2 and "calibrat" in err and len(err.strip().splitlines()) == 1
 
