@@ -21,7 +21,7 @@ demo: $(VENV)/.installed
 	$(VENV)/bin/jaxcoh demo --out out
 
 test: $(VENV)/.installed-test
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadfile
 
 bench: $(VENV)/.installed-test
 	$(PY) benchmarks/run_all.py
