@@ -13,7 +13,10 @@ The pieces, each small and explicit:
   e; particle-particle: e and cohesion, linear in A / D_c^2), :func:`agglomeration_problem`
   (accumulated merges against time through the relaxed count ``merges_soft``, optionally
   averaged over an ensemble) and :func:`windowed_problem` (multiple shooting: windows
-  restarted from observed states, for long or chaotic runs). :func:`combine` joins them.
+  restarted from observed states, for long or chaotic runs; with hard merges compare
+  only the bodies that are the same in model and data,
+  ``observable="velocity_matched"``, :func:`matched_velocity`). :func:`combine` joins
+  them.
 * :func:`fit`: optax Adam (default, decaying learning rate) or L-BFGS, several starts at
   once with ``vmap``, stop on tolerance, full loss history.
 * :func:`uncertainty`: Gauss-Newton information at the optimum: standard errors, 95 %
@@ -201,6 +204,9 @@ class Problem:
       sigma: one standard deviation of each observation, or None (unknown: the
         residual scale is then estimated from the fit, PHYSICS.md 12).
       name, xlabel, ylabel: for reports.
+      mask: optional ``mask(params) -> bool per data point``: the points the model
+        is compared at (``windowed_problem(observable="velocity_matched")``: bodies
+        that are the same in model and data); the others have residual exactly zero.
       scale: residual scale used when sigma is None (rms of y).
     """
 
@@ -211,6 +217,7 @@ class Problem:
     name: str = "data"
     xlabel: str = "x"
     ylabel: str = "y"
+    mask: Callable[[Params], jax.Array] | None = None
 
     @property
     def scale(self) -> np.ndarray:
@@ -458,9 +465,33 @@ def agglomeration_problem(config: Config, params: Params, state: ParticleState, 
                    "time (s)", "accumulated merges (-)")
 
 
+def matched_velocity(velocity, alive, n_primary, obs_velocity, obs_alive,
+                     obs_n_primary):
+    """Model velocities of the bodies that are the same in model and data.
+
+    A slot is *matched* when it is alive in both and holds the same number of
+    primaries (``n_primary``): the same body, as a camera tracking particles would
+    pair them. A body whose merge history differs (a collision that stuck in one and
+    rebounded in the other) is not comparable, and its velocity is not a smooth
+    function of the parameters across that decision.
+
+    Args:
+      velocity, alive, n_primary: the model's slots, (..., cap, dim), (..., cap).
+      obs_velocity, obs_alive, obs_n_primary: the observed slots, same shapes.
+
+    Returns:
+      ``(v, match)``: ``v`` is the model velocity where matched and the observed
+      velocity elsewhere (so that residual is exactly zero and carries no gradient);
+      ``match`` is the (..., cap) boolean mask.
+    """
+    match = alive & obs_alive & (n_primary == obs_n_primary)
+    return jnp.where(match[..., None], velocity, obs_velocity), match
+
+
 def windowed_problem(config: Config, params: Params, starts: ParticleState,
                      window_steps: int, observed, observable="merges", sigma=None,
-                     nbrs=None, times=None, name="windowed") -> Problem:
+                     nbrs=None, times=None, name="windowed", alive=None,
+                     n_primary=None) -> Problem:
     """Multiple shooting: each window restarts the model from an observed state.
 
     For long or chaotic runs the gradient of one full-horizon trajectory grows
@@ -472,44 +503,93 @@ def windowed_problem(config: Config, params: Params, starts: ParticleState,
       starts: a batched :class:`ParticleState` (leading axis: windows), the observed
         states at the window starts.
       window_steps: steps per window.
-      observed: (k, ...) observed values at the window ends.
+      observed: (k, ...) observed values at the window ends; for
+        ``"velocity_matched"`` either the batched observed end states
+        (:class:`ParticleState`) or (k, cap, dim) velocities with ``alive`` and
+        ``n_primary``.
       observable: ``"merges"`` (merges in the window, modelled by ``merges_soft``),
-        ``"velocity"`` (velocities of all slots, dead slots zero) or a callable
-        ``f(state_end, totals) -> array``.
+        ``"velocity"`` (velocities of all slots, dead slots zero),
+        ``"velocity_matched"`` (velocities of the bodies that are the same in model
+        and data, :func:`matched_velocity`; every other slot has residual exactly
+        zero) or a callable ``f(state_end, totals) -> array``.
+        With hard merges use ``"velocity_matched"`` and short windows: ``"velocity"``
+        compares a merged body with two separate ones wherever a stick decision
+        differs between model and data (collisions with an approach speed between
+        the two v_crit), a large residual that jumps with the parameters. Between
+        such decisions a rebound is linear in e and kappa (PHYSICS.md 12), so the
+        matched loss is near-quadratic in them.
+      alive, n_primary: (k, cap) observed slots at the window ends (only for
+        ``"velocity_matched"`` with array ``observed``).
       times: window start times for plots (default: window index).
+
+    Returns:
+      a :class:`Problem`; for ``"velocity_matched"`` its ``mask(params)`` says which
+      data points are compared.
     """
     step = make_step(config)
     if nbrs is None:
         nbrs = _allocate(config, jax.tree.map(lambda a: a[0], starts))
-    if observable == "merges":
-        def obs(s, tot):
-            return tot.merges_soft
+    k = len(jax.tree.leaves(starts)[0])
+    mask = None
+    if observable == "velocity_matched":
+        if isinstance(observed, ParticleState):
+            alive, n_primary = observed.alive, observed.n_primary
+            observed = observed.velocity
+        if alive is None or n_primary is None:
+            raise ConfigError("observable='velocity_matched' needs the observed alive "
+                              "and n_primary of the window ends (or observed end "
+                              "states)")
+        o_alive = jnp.asarray(alive, bool).reshape(k, -1)
+        o_nprim = jnp.asarray(n_primary).reshape(k, -1)
+        o_vel = jnp.where(o_alive[..., None], jnp.asarray(observed, float).reshape(
+            k, o_alive.shape[1], -1), 0.0)
+        observed = o_vel
+
+        def obs(s, tot, o):
+            v, m = matched_velocity(s.velocity, s.alive, s.n_primary, *o)
+            return v.ravel(), jnp.repeat(m, v.shape[-1])
+
+        extra = (o_vel, o_alive, o_nprim)
+    elif observable == "merges":
+        def obs(s, tot, o):
+            return tot.merges_soft, None
+        extra = None
     elif observable == "velocity":
-        def obs(s, tot):
-            return jnp.where(s.alive[:, None], s.velocity, 0.0).ravel()
+        def obs(s, tot, o):
+            return jnp.where(s.alive[:, None], s.velocity, 0.0).ravel(), None
+        extra = None
     elif callable(observable):
-        obs = observable
+        def obs(s, tot, o):
+            return observable(s, tot), None
+        extra = None
     else:
-        raise ConfigError(f"observable={observable!r}: 'merges', 'velocity' or a "
-                          "callable")
+        raise ConfigError(f"observable={observable!r}: 'merges', 'velocity', "
+                          "'velocity_matched' or a callable")
 
-    def one(p, s):
+    def one(p, s, o):
         s, _, tot, _ = rollout(step, p, s, nbrs, window_steps)
-        return obs(s, tot), tot.status
+        val, m = obs(s, tot, o)
+        return val, m, tot.status
 
+    @jax.jit
     def run(p):
-        return jax.vmap(one, in_axes=(None, 0))(p, starts)
+        return jax.vmap(one, in_axes=(None, 0, 0 if extra is not None else None))(
+            p, starts, extra)
 
+    # One compiled forward run serves the status check, predict and mask.
     def predict(p):
         return jnp.ravel(run(p)[0])
 
-    _check_status(jax.jit(run)(params)[1], "windowed_problem")
+    if extra is not None:
+        def mask(p):
+            return jnp.ravel(run(p)[1])
+
+    _check_status(run(params)[2], "windowed_problem")
     y = np.ravel(np.asarray(observed, float))
-    k = len(jax.tree.leaves(starts)[0])
     x = np.asarray(times, float) if times is not None else np.arange(k, dtype=float)
     x = np.repeat(x, y.size // k)
-    return Problem(jax.jit(predict), x, y, _as_sigma(sigma, y), name,
-                   "window start", observable if isinstance(observable, str) else "y")
+    return Problem(predict, x, y, _as_sigma(sigma, y), name, "window start",
+                   observable if isinstance(observable, str) else "y", mask)
 
 
 # ------------------------------------------------------------------ fitting

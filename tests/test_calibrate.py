@@ -287,3 +287,72 @@ def test_cli_writes_report(tmp_path, capsys):
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())
     u = rep["uncertainty"]
     assert u["lower"][0] < E_TRUE < u["upper"][0]
+
+
+# ------------------------------------------------------------------ windowed, matched
+def test_windowed_matched_velocity_through_a_merge_mismatch():
+    """``velocity_matched`` compares only bodies that are the same in model and data.
+
+    Four head-on pairs of 10 um spheres in vacuum, one window of 2 steps: pair A at
+    1.1 v_crit (rebounds at the truth, sticks at e -30 %, kappa +30 %), B1 and B2 at
+    2 and 4 v_crit (rebound in both), C at 0.6 v_crit (sticks in both). At the start
+    the A slots differ in merge history: their residuals are exactly zero (not the
+    merged-vs-separate difference), the others are the plain velocity residuals, and
+    Gauss-Newton on the matched residuals recovers e and kappa through the flip.
+    """
+    from jaxcoh import agglomerate
+
+    r = 5e-6
+    cfg = jc.Config(dim=2, box=(200e-6, 200e-6), dt=2e-4, capacity=8, drag="none",
+                    n_rounds=1, wall_rounds=1)
+    truth = jc.Params.tio2(2, gravity=np.zeros(2), fluid_viscosity=0.0,
+                           fluid_density=0.0, restitution=0.9)
+    m = jc.state.sphere_mass(r, 4230.0)
+    v_crit = agglomerate.critical_velocity(cfg, truth, m, m, r, r)
+    pos, vel = [], []
+    for k, f in enumerate((1.1, 2.0, 4.0, 0.6)):
+        v = f * v_crit
+        gap = 0.5 * v * cfg.dt  # contact mid-step
+        y = 30e-6 + 45e-6 * k
+        pos += [[100e-6 - r - gap / 2, y], [100e-6 + r + gap / 2, y]]
+        vel += [[v / 2, 0.02], [-v / 2, 0.02]]  # a common drift: merged != rebound
+    s = jc.init_state(cfg, truth, np.array(pos), r, velocity=np.array(vel))
+    nbrs = jc.allocate(cfg, s)
+    step = jc.make_step(cfg)
+    run = jax.jit(lambda p: rollout(step, p, s, nbrs, 2)[0])
+    ends = jax.tree.map(lambda a: a[None], run(truth))
+    assert np.asarray(ends.n_primary[0]).tolist() == [1, 1, 1, 1, 1, 1, 2, 0]
+    pr = cal.windowed_problem(cfg, truth, jax.tree.map(lambda a: a[None], s), 2, ends,
+                              "velocity_matched", nbrs=nbrs)
+    off = truth.replace(restitution=jnp.asarray(0.7 * 0.9), hamaker=1.3 * truth.hamaker)
+    model = run(off)
+    assert np.asarray(model.n_primary).tolist() == [2, 0, 1, 1, 1, 1, 2, 0]  # A stuck
+
+    np.testing.assert_array_equal(np.asarray(pr.residuals(truth)), 0.0)
+    res = np.asarray(pr.residuals(off)).reshape(8, 2)
+    mask = np.asarray(pr.mask(off)).reshape(8, 2)[:, 0]
+    assert mask.tolist() == [False, False, True, True, True, True, True, False]
+    np.testing.assert_array_equal(res[~mask], 0.0)
+    plain = (np.where(np.asarray(model.alive)[:, None], np.asarray(model.velocity), 0.0)
+             - np.where(np.asarray(ends.alive[0])[:, None],
+                        np.asarray(ends.velocity[0]), 0.0)) / pr.scale.reshape(8, 2)
+    np.testing.assert_allclose(res[mask], plain[mask], rtol=1e-12, atol=1e-15)
+    assert np.all(np.abs(res[2:6, 0]) > 0.1)  # the rebounds carry e and kappa
+    assert np.abs(plain[:2, 1]).max() > 0.3  # unmatched: merged vs separate bodies
+
+    # Gauss-Newton on the matched residuals (central-difference Jacobian: the forward
+    # run is compiled already; AD through windows is checked in fit_windowed.py).
+    par = cal.Parametrization.create(["e", "kappa"], truth)
+
+    def resid(z):
+        return np.asarray(pr.residuals(par.to_params(jnp.asarray(z), truth)))
+
+    z = np.asarray(par.to_z(off))
+    for _ in range(8):
+        h = 1e-6 * np.eye(2)
+        jk = np.stack([(resid(z + d) - resid(z - d)) / 2e-6 for d in h], axis=1)
+        z = z - np.linalg.lstsq(jk, resid(z), rcond=None)[0]
+    e_fit, k_fit = np.asarray(par.values(jnp.asarray(z)))
+    assert abs(e_fit / 0.9 - 1) < 0.005
+    assert abs(k_fit / float(truth.cohesion_strength) - 1) < 0.005
+    assert int(np.sum(np.asarray(pr.mask(par.to_params(jnp.asarray(z), truth))))) == 14
