@@ -21,25 +21,10 @@ All three hypotheses share one compiled step program per time step (a 2 m × 2 m
 outputs come from a full run. `VALIDATION.md` collects the claims and the numbers.
 
 # %%
-import os, time
-QUICK = os.environ.get("JAXCOH_NOTEBOOK_QUICK", "0") == "1"
-print("QUICK =", QUICK)
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               " --xla_backend_optimization_level=0").strip()
-import jax
-jax.config.update("jax_enable_x64", True)
-if os.environ.get("JAXCOH_JAX_CACHE"):
-    jax.config.update("jax_compilation_cache_dir", os.environ["JAXCOH_JAX_CACHE"])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-import numpy as np
-import matplotlib
-import matplotlib.pyplot as plt
-%matplotlib inline
-plt.rcParams.update({"figure.dpi": 72, "font.size": 9})
+from _setup import QUICK, T0, jax, np, plt   # quick switch, float64, compile cache, figures
+import time
 import jaxcoh as jc
 from jaxcoh import scenarios, simulate
-T0 = time.perf_counter()
 
 G = 9.81
 E_REST = 0.9

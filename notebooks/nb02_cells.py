@@ -17,23 +17,9 @@ where particles pile up and meet at low speed.
 `JAXCOH_NOTEBOOK_QUICK=1` shrinks the cloud, the grid and the run.
 
 # %%
-import os, time
-QUICK = os.environ.get("JAXCOH_NOTEBOOK_QUICK", "0") == "1"
-print("QUICK =", QUICK)
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
-                               " --xla_backend_optimization_level=0").strip()
-import jax
-jax.config.update("jax_enable_x64", True)
-if os.environ.get("JAXCOH_JAX_CACHE"):
-    jax.config.update("jax_compilation_cache_dir", os.environ["JAXCOH_JAX_CACHE"])
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
-import numpy as np
-import matplotlib.pyplot as plt
-%matplotlib inline
-plt.rcParams.update({"figure.dpi": 72, "font.size": 9})
+from _setup import QUICK, T0, jax, np, plt   # quick switch, float64, compile cache, figures
+import time
 from jaxcoh import ensemble, scenarios
-T0 = time.perf_counter()
 
 N = 16 if QUICK else 40
 SIDE = 120e-6 if QUICK else 200e-6
