@@ -1,12 +1,11 @@
-"""The paper-reproduction notebooks: they execute (quick mode) and are stored with outputs.
+"""The paper-reproduction notebooks: they execute (quick mode), stored with outputs.
 
-Each notebook runs in a fresh ``python3`` kernel of this interpreter (ipykernel ships that
-kernelspec inside the venv) with ``JAXCOH_NOTEBOOK_QUICK=1``; any cell error fails the test.
-The stored copies must carry the figures of a full (not quick) run.
+Each notebook runs in a fresh ``python3`` kernel of this interpreter (ipykernel ships
+that kernelspec inside the venv) with ``JAXCOH_NOTEBOOK_QUICK=1``; any cell error fails
+the test. The stored copies must carry the figures of a full (not quick) run.
 """
 
 import base64
-import os
 import sys
 from pathlib import Path
 
@@ -20,9 +19,12 @@ NB_DIR = ROOT / "notebooks"
 sys.path.insert(0, str(NB_DIR))
 import build  # noqa: E402
 
-# Notebook 03 (calibration) is not finished: its fit does not yet run within the
-# suite's time budget and it has no stored, executed copy; it is left out here.
-NAMES = sorted((k, v) for k, v in build.NOTEBOOKS.items() if k != "03")
+NAMES = sorted(build.NOTEBOOKS.items())
+# What a quick run must print besides reaching its end (03: the calibration recovers
+# the known truth within its 95 % intervals and reports the A-D_c ridge).
+EXPECT = {"03": ("truth inside the 95 % intervals: True",
+                 "not determined by these data",
+                 "only kappa = A/D_c^2 enters the collision model")}
 
 
 def _kernel_ok():
@@ -59,7 +61,10 @@ def test_notebook_executes_quick(key, name, monkeypatch):
     assert not [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
                 if o.output_type == "error"]
     assert _pngs(nb), f"{name}: no figure produced"
-    assert "notebook wall time" in _streams(nb), f"{name}: did not reach its end"
+    text = _streams(nb)
+    assert "notebook wall time" in text, f"{name}: did not reach its end"
+    for phrase in EXPECT.get(key, ()):
+        assert phrase in text, f"{name}: output lacks {phrase!r}"
 
 
 @pytest.mark.parametrize("key,name", NAMES)
@@ -76,5 +81,6 @@ def test_stored_notebook_has_full_outputs(key, name):
     assert all(base64.b64decode(p)[:8] == b"\x89PNG\r\n\x1a\n" for p in pngs)
     text = _streams(nb)
     assert "QUICK = False" in text, f"{name}: stored from a quick run"
-    assert not [o for c in nb.cells if c.cell_type == "code" for o in c.get("outputs", [])
-                if o.output_type == "error"], f"{name}: stored with an error"
+    assert not [o for c in nb.cells if c.cell_type == "code"
+                for o in c.get("outputs", []) if o.output_type == "error"], (
+        f"{name}: stored with an error")
