@@ -610,7 +610,8 @@ def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
     """Seconds per jaxcoh step on the same particles, box and dt as ``time_per_step``.
 
     Stokes drag (the seed's f(Re) = 1), gravity, cohesion; a jitted ``lax.scan`` of k
-    steps, median of ``repeats`` calls after compilation. Returns (s/step, compile s).
+    steps, median of ``repeats`` calls after compilation. Returns (s/step, compile s,
+    info: steps per call, status bits, candidate and buffer sizes of the last call).
     """
     import statistics
 
@@ -623,8 +624,9 @@ def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
     config = jc.Config(dim=dim, box=(box,) * dim, dt=dt, capacity=N, drag="stokes")
     params = jc.Params.tio2(dim)
     state = jc.init_state(config, params, pos, rad, velocity=vel)
-    # extra_capacity=1: jax-md multiplies it by N for sparse lists; jaxcoh's default
-    # (capacity) would allocate all N(N-1)/2 pairs (see benchmarks/README.md, bugs)
+    # extra_capacity=1 (N spare pairs; jax-md multiplies it by N for sparse lists):
+    # jaxcoh's default since the O(N^2)-buffer fix, explicit so the figures do not
+    # depend on it
     nbrs = jc.allocate(config, state, extra_capacity=1)
     step = jc.make_step(config)
     k = k or int(max(4, min(100, 2e5 // N)))
@@ -639,9 +641,15 @@ def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        jax.block_until_ready(run(params, state, nbrs))
+        out = jax.block_until_ready(run(params, state, nbrs))
         times.append((time.perf_counter() - t0) / k)
-    return statistics.median(times), compile_s
+    tot = out[2]
+    # a set overflow bit means part of the work was dropped: the timing is then a
+    # lower bound (simulate.run would regrow the buffers and repeat the chunk)
+    info = dict(k=k, status=int(tot.status), candidates_max=int(tot.candidates),
+                pair_capacity=config.pairs, neighbor_buffer=int(nbrs.idx.shape[1]),
+                pair_collisions=int(tot.pair_collisions), merges=int(tot.merges))
+    return statistics.median(times), compile_s, info
 
 
 def _slope(ns, ts):
@@ -650,51 +658,69 @@ def _slope(ns, ts):
     return float(np.polyfit(logn, np.log(np.asarray(ts)), 1)[0])
 
 
-def benchmark(quick=False, scaling=None, repeats=3, log=print):
+def benchmark(quick=False, scaling=None, repeats=3, log=print, sizes=None):
     """Cost per step of the seed loop and of jaxcoh on the same 3-D case.
 
     Both sides are measured directly (no extrapolation): the seed loop for 1 step at
     N >= 1000 and 2 below, jaxcoh as the median of ``repeats`` k-step scans.
     ``scaling``: extra jaxcoh-only sizes for its exponent (full mode: 1e3 .. 1e6).
+    ``sizes``: the side-by-side sizes (default: up to 2000 in quick mode, 5000 in
+    full mode).
     """
-    sizes = [100, 200, 500, 1000, 2000] if quick else [100, 200, 500, 1000, 2000, 5000]
+    if sizes is None:
+        sizes = [100, 200, 500, 1000, 2000] if quick else \
+            [100, 200, 500, 1000, 2000, 5000]
     if scaling is None:
         scaling = [] if quick else [1000, 10_000, 100_000, 1_000_000]
     cases = []
     for n in sizes:
-        t_jc, comp = jaxcoh_time_per_step(n, repeats=repeats)
-        t_seed = time_per_step(n, n_steps=2 if n < 1000 else 1)
+        t_jc, comp, info = jaxcoh_time_per_step(n, repeats=repeats)
+        seed_steps = 2 if n < 1000 else 1
+        t_seed = time_per_step(n, n_steps=seed_steps)
         cases.append(dict(N=n, seed_s_per_step=t_seed, jaxcoh_s_per_step=t_jc,
-                          speedup=t_seed / t_jc, seed_steps_timed=2 if n < 1000 else 1,
-                          jaxcoh_compile_s=comp))
+                          speedup=t_seed / t_jc, seed_steps_timed=seed_steps,
+                          jaxcoh_compile_s=comp, jaxcoh=info))
         log(f"N={n}: seed {t_seed:.4g} s/step, jaxcoh {t_jc:.4g} s/step, "
             f"speed-up {t_seed / t_jc:.4g}")
     ns = [c["N"] for c in cases]
+    fit = len(ns) >= 2
     out = dict(
         cases=cases,
-        exponent_seed=_slope(ns, [c["seed_s_per_step"] for c in cases]),
-        exponent_jaxcoh=_slope(ns, [c["jaxcoh_s_per_step"] for c in cases]),
-        exponent_range=[min(ns), max(ns)],
+        exponent_seed=_slope(ns, [c["seed_s_per_step"] for c in cases]) if fit
+        else None,
+        exponent_jaxcoh=_slope(ns, [c["jaxcoh_s_per_step"] for c in cases]) if fit
+        else None,
+        exponent_range=[min(ns), max(ns)] if ns else None,
         case="3-D, 1 um TiO2, 5 % volume fraction, rms 0.05 m/s, dt = 0.2 tau_p "
              "(2.6 us), Stokes drag, gravity, cohesion; seed: float64 NumPy loop; "
              "jaxcoh: JAX default float (see 'float')",
     )
+    big = [c for c in cases if c["N"] >= 1000]
+    if len(big) >= 2:
+        nb = [c["N"] for c in big]
+        out["exponent_seed_ge_1e3"] = _slope(nb, [c["seed_s_per_step"] for c in big])
+        out["exponent_jaxcoh_ge_1e3"] = _slope(nb,
+                                               [c["jaxcoh_s_per_step"] for c in big])
+        out["exponent_range_ge_1e3"] = [min(nb), max(nb)]
     if scaling:
         rows = []
         for n in scaling:
-            t_jc, comp = jaxcoh_time_per_step(n, repeats=repeats,
-                                              k=int(max(2, min(100, 2e5 // n))))
-            rows.append(dict(N=n, jaxcoh_s_per_step=t_jc, jaxcoh_compile_s=comp))
-            log(f"jaxcoh scaling N={n}: {t_jc:.4g} s/step")
+            t_jc, comp, info = jaxcoh_time_per_step(
+                n, repeats=repeats, k=int(max(2, min(100, 2e5 // n))))
+            rows.append(dict(N=n, jaxcoh_s_per_step=t_jc, jaxcoh_compile_s=comp,
+                             jaxcoh=info))
+            log(f"jaxcoh scaling N={n}: {t_jc:.4g} s/step {info}")
         out["jaxcoh_scaling"] = rows
         out["exponent_jaxcoh_1e3_1e6"] = _slope([r["N"] for r in rows],
                                                 [r["jaxcoh_s_per_step"] for r in rows])
+        out["scaling_range"] = [min(scaling), max(scaling)]
     return out
 
 
 def main(argv=None):
     import argparse
     import json
+    import os
     import sys
 
     p = argparse.ArgumentParser(description="seed algorithm vs jaxcoh: cost per step")
@@ -702,6 +728,10 @@ def main(argv=None):
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--demo", action="store_true", help="the small physics demo")
     p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--sizes", default=None,
+                   help="comma list of N for the side-by-side cases")
+    p.add_argument("--scaling", default=None,
+                   help="comma list of N for jaxcoh-only scaling ('' for none)")
     args = p.parse_args(argv)
     if args.demo:
         _demo()
@@ -711,8 +741,18 @@ def main(argv=None):
     def log(msg):
         print(msg, file=sys.stderr if args.json else sys.stdout, flush=True)
 
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    from benchmarks import throughput as tp  # the persistent compile cache, machine
+
+    def ints(text):
+        return [int(float(x)) for x in text.split(",") if x.strip()]
+
+    sizes = ints(args.sizes) if args.sizes is not None else None
+    scaling = ints(args.scaling) if args.scaling is not None else None
     t0 = time.perf_counter()
-    out = benchmark(quick=args.quick, repeats=args.repeats, log=log)
+    out = benchmark(quick=args.quick, repeats=args.repeats, log=log, sizes=sizes,
+                    scaling=scaling)
+    out["machine"] = tp.machine_info()
     out["float"] = "float64" if jax.config.jax_enable_x64 else "float32"
     out["quick"] = args.quick
     out["wall_s"] = time.perf_counter() - t0

@@ -13,7 +13,7 @@
 Usage::
 
   python benchmarks/roofline.py --json           # N = 1e5, 3-D
-  python benchmarks/roofline.py --json --quick   # N = 1e5, fewer repeats
+  python benchmarks/roofline.py --json --quick   # N = 1e5, 2 x 3 steps timed
 
 Prints ``{"N", "bandwidth_gbs", "bytes_per_particle_step", "achieved_gbs",
 "fraction", ...}``.
@@ -78,14 +78,15 @@ def main(argv=None):
     p.add_argument("--N", type=int, default=100_000)
     p.add_argument("--dim", type=int, default=3)
     args = p.parse_args(argv)
-    repeats = 3 if args.quick else 5
+    repeats = 2 if args.quick else 5
     t_start = time.perf_counter()
+    load_start = [round(x, 2) for x in os.getloadavg()]
     n = args.N
     config, params, state, nbrs = tp.make_case(args.dim, n)
     step = jc.make_step(config)
     one = jax.jit(step)
     bytes_step, flops_step = _cost(one.lower(params, state, nbrs).compile())
-    k = 5 if args.quick else 10
+    k = 3 if args.quick else 10  # N = 1e5 on 2 loaded cores: 10-25 s per step
     runner = tp.jaxcoh_runner(config, params, state, nbrs, k)
     t0 = time.perf_counter()
     runner()
@@ -119,6 +120,9 @@ def main(argv=None):
         bytes_source="XLA cost_analysis() of jax.jit(step), one step (incl. "
                      "neighbour update); an upper bound on DRAM traffic",
         machine=tp.machine_info(),
+        loadavg_start=load_start,
+        steps_per_call=k, repeats=repeats,
+        bandwidth_times=bw_ts + bw_ts2,
         wall_s=time.perf_counter() - t_start,
     )
     if args.json:

@@ -113,8 +113,9 @@ def plots():
                   label=f"jaxcoh, slope {rs['exponent_jaxcoh']:.2f}")
         if rs.get("jaxcoh_scaling"):
             sc = rs["jaxcoh_scaling"]
+            lo, hi = min(r["N"] for r in sc), max(r["N"] for r in sc)
             ax.loglog([r["N"] for r in sc], [r["jaxcoh_s_per_step"] for r in sc],
-                      "s:", label="jaxcoh 1e3..1e6, slope "
+                      "s:", label=f"jaxcoh alone {lo:.0e}..{hi:.0e}, slope "
                       f"{rs['exponent_jaxcoh_1e3_1e6']:.2f}")
         ax.set_xlabel("N particles")
         ax.set_ylabel("wall s per step")
@@ -164,6 +165,11 @@ def markdown():
                 for c in rs["cases"]]
         out.append(f"\nexponents: seed {rs['exponent_seed']:.2f}, jaxcoh "
                    f"{rs['exponent_jaxcoh']:.2f}\n")
+        if rs.get("jaxcoh_scaling"):
+            out += ["| N (jaxcoh alone) | jaxcoh s/step |", "|---|---|"]
+            out += [f"| {r['N']} | {r['jaxcoh_s_per_step']:.3g} |"
+                    for r in rs["jaxcoh_scaling"]]
+            out.append(f"\njaxcoh exponent {rs['exponent_jaxcoh_1e3_1e6']:.2f}\n")
     vl = _load("vs_lammps")
     if vl and vl.get("cases"):
         out += ["| N | LAMMPS dt | jaxcoh dt | LAMMPS psps | jaxcoh psps | "

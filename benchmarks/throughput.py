@@ -43,6 +43,27 @@ import jax  # noqa: E402
 if "--x64" in sys.argv:
     jax.config.update("jax_enable_x64", True)
 
+
+def enable_compile_cache():
+    """JAX's persistent compilation cache for the benchmarks (outside the repo).
+
+    Compiling the jaxcoh step takes 1-4 minutes on the shared 2-core CPU box; a rerun
+    of the same program (same config, sizes and float width) then loads it instead.
+    Timings are taken after compilation either way; ``compile_s`` in the JSON is a
+    cache load when the program was compiled before. ``JAXCOH_BENCH_CACHE=""`` turns
+    it off.
+    """
+    path = os.environ.get("JAXCOH_BENCH_CACHE",
+                          os.path.join(os.path.expanduser("~"), ".cache", "jaxcoh",
+                                       "jax-bench"))
+    if path:
+        jax.config.update("jax_compilation_cache_dir", path)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+    return path or None
+
+
+COMPILE_CACHE = enable_compile_cache()
+
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
@@ -78,6 +99,7 @@ def machine_info():
         jax=jax.__version__,
         python=platform.python_version(),
         float=("float64" if jax.config.jax_enable_x64 else "float32"),
+        compile_cache=COMPILE_CACHE,
     )
 
 
@@ -106,10 +128,11 @@ def make_case(dim, n, *, dt=DT, fraction=None, speed=SPEED, seed=0, **config_kw)
 def allocate(config, state, **kw):
     """``jc.allocate`` with a per-particle extra buffer of 1 pair.
 
-    jax-md multiplies ``extra_capacity`` by N for sparse formats, so jaxcoh's default
-    (``extra_capacity = capacity``) allocates N^2 extra pairs, which is clamped to all
-    N(N-1)/2 pairs: an O(N^2) list (reported as a jaxcoh bug). ``extra_capacity=1``
-    gives N spare slots, the buffer a user would want.
+    jax-md multiplies ``extra_capacity`` by N for sparse formats. jaxcoh's old default
+    (``extra_capacity = capacity``) allocated N^2 extra pairs, clamped to all N(N-1)/2
+    pairs (an O(N^2) list; reported, and fixed in ``jaxcoh.neighbors`` since: the
+    default is now 1). Passing 1 explicitly keeps the benchmarks independent of that
+    default: N spare slots.
     """
     return jc.allocate(config, state, extra_capacity=1, **kw)
 

@@ -11,11 +11,11 @@ Time steps:
   restitution at v >= 0.1 m/s); ``--lammps-scan`` reruns that scan (minutes).
 * jaxcoh: the largest dt of a ladder whose results agree with a 10x smaller dt on
   (1) binary head-on collisions (rebound ratio at 1 and 0.2 m/s within 1 %, stick at
-  0.05 m/s), (2) the settling velocity of a lone particle after 5 tau_p (1 %; full
-  mode only: quick relies on (3)'s mean vz against the Stokes speed),
+  0.05 m/s), (2) the settling velocity of a lone particle after 5 tau_p (1 %),
   (3) the N = 1000 box over 50 us: pair collisions, merges (10 %: chaotic
   trajectories, counts are statistical) and the mean vertical velocity at the end
-  (5 % of the Stokes settling speed g tau_p).
+  (5 % of the Stokes settling speed g tau_p, or 3 standard errors of the difference
+  where the survivors' residual random velocities make the mean noisier than that).
 
 Throughput: both timed after setup/compilation on the same start state (LAMMPS: the
 notes' ``run_box``, single process; jaxcoh: a jitted scan of k steps, median of
@@ -102,8 +102,13 @@ def box_case(n, dt, seed=0, **config_kw):
 
 
 def _binary(dt, v):
-    """Head-on pair, no gravity, no drag: (rebound ratio, merged)."""
-    box = 20e-6
+    """Head-on pair, no gravity, no drag: (rebound ratio, merged).
+
+    The box grows with dt so that the rebounding pair cannot reach a wall within the
+    4 steps (at dt = 1e-5 s and 1 m/s it travels ~20 um); it depends on dt only, so
+    the coarse run of one rung and the fine run of the next share a compiled step.
+    """
+    box = max(20e-6, 8 * 1.0 * dt + 10e-6)  # 1.0 m/s: the fastest binary speed
     config = jc.Config(dim=3, box=(box,) * 3, dt=dt, capacity=2, drag="none")
     params = params3(gravity=np.zeros(3))
     gap = 0.3 * v * dt + 1e-9  # first touch inside the first step, off the grid
@@ -141,10 +146,14 @@ def _box_outcome(dt, n=1000, t_end=5e-5):
     res = run(config, params, state, steps, chunk, chunk)
     s = res.state
     alive = np.asarray(s.alive)
-    vz = float(np.mean(np.asarray(s.velocity)[alive, 2]))
+    vz_all = np.asarray(s.velocity)[alive, 2]
+    vz = float(np.mean(vz_all))
     return dict(pair_collisions=int(res.totals.pair_collisions),
                 merges=int(res.totals.merges), mean_vz=vz, steps=steps,
-                wall_collisions=int(res.totals.wall_collisions))
+                wall_collisions=int(res.totals.wall_collisions),
+                n_alive=int(alive.sum()),
+                vz_std_err=float(np.std(vz_all) / math.sqrt(max(1, alive.sum()))),
+                status=int(res.totals.status))
 
 
 def jaxcoh_dt_scan(ladder, quick=False):
@@ -161,16 +170,23 @@ def jaxcoh_dt_scan(ladder, quick=False):
             ef, mf = _binary(fine, v)
             row[f"binary_{v}"] = dict(coarse=ec, fine=ef, merged=[mc, mf])
             ok &= (mc == mf) and (mc or abs(ec - ef) <= 0.01 * abs(ef))
-        if not quick:
-            sc, _ = _settling(coarse)
-            sf, _ = _settling(fine)
-            row["settling_vz"] = dict(coarse=sc, fine=sf, stokes=-v_settle)
-            ok &= abs(sc - sf) <= 0.01 * abs(sf)
+        # cheap (a 1-slot config); the direct test of the drag integrator
+        sc, _ = _settling(coarse)
+        sf, _ = _settling(fine)
+        row["settling_vz"] = dict(coarse=sc, fine=sf, stokes=-v_settle)
+        ok &= abs(sc - sf) <= 0.01 * abs(sf)
         bc, bf = _box_outcome(coarse), _box_outcome(fine)
         row["box"] = dict(coarse=bc, fine=bf, stokes_vz=-v_settle)
         for key in ("pair_collisions", "merges"):
             ok &= abs(bc[key] - bf[key]) <= 0.1 * max(bf[key], 10)
-        ok &= abs(bc["mean_vz"] - bf["mean_vz"]) <= 0.05 * v_settle
+        # The box is chaotic: coarse and fine trajectories decorrelate, so the mean vz
+        # of ~600 survivors carries the sampling noise of their residual random
+        # velocities (rms ~2e-3 m/s after 50 us = 4 tau_p, i.e. a standard error
+        # ~1e-4 m/s, the size of the Stokes speed itself). Agreement: within 5 % of
+        # the Stokes speed or 3 standard errors of the difference, whichever is larger.
+        se = math.hypot(bc["vz_std_err"], bf["vz_std_err"])
+        row["box"]["vz_tolerance"] = max(0.05 * v_settle, 3 * se)
+        ok &= abs(bc["mean_vz"] - bf["mean_vz"]) <= max(0.05 * v_settle, 3 * se)
         row["ok"] = bool(ok)
         rows.append(row)
         log(f"jaxcoh dt={dt:.1e}: ok={ok} {row}")
@@ -184,19 +200,36 @@ def jaxcoh_dt_scan(ladder, quick=False):
 # ------------------------------------------------------------------ throughput
 
 
-def jaxcoh_box_speed(n, dt, repeats, k):
+def jaxcoh_box_runner(n, dt, k):
+    """(compiled k-step thunk, compile s) for the jaxcoh box of N particles at dt."""
     config, params, state = box_case(n, dt)
     nbrs = tp.allocate(config, state)
     run = tp.jaxcoh_runner(config, params, state, nbrs, k)
     t0 = time.perf_counter()
     run()
-    comp = time.perf_counter() - t0
-    ts = [tp.timed(run) for _ in range(repeats)]
-    t = statistics.median(ts)
+    return run, time.perf_counter() - t0
+
+
+def box_speeds(n, lammps_dt, lsteps, jaxcoh_dt, k, repeats):
+    """Both codes on the N box, timed interleaved (LAMMPS run, jaxcoh run, ...) so
+    that the load of the shared machine hits both alike; medians of ``repeats``."""
+    run, comp = jaxcoh_box_runner(n, jaxcoh_dt, k)
+    lam, jts = [], []
+    for _ in range(repeats):
+        lam.append(lc.run_box(n, lammps_dt, lsteps))
+        jts.append(tp.timed(run))
+    t = statistics.median(jts)
+    lam_wall = statistics.median([r["wall_s"] for r in lam])
     _, _, tot = run()
-    return dict(wall_s=t, steps=k, psps=n * k / t, sim_s_per_wall_s=k * dt / t,
-                compile_s=comp, status=int(tot.status),
-                pair_collisions=int(tot.pair_collisions), times=ts)
+    jx = dict(wall_s=t, steps=k, psps=n * k / t, sim_s_per_wall_s=k * jaxcoh_dt / t,
+              compile_s=comp, status=int(tot.status),
+              pair_collisions=int(tot.pair_collisions), merges=int(tot.merges),
+              times=jts)
+    lm = dict(wall_s=lam_wall, steps=lsteps, psps=n * lsteps / lam_wall,
+              sim_s_per_wall_s=lsteps * lammps_dt / lam_wall,
+              times=[r["wall_s"] for r in lam], contacts_end=lam[-1]["contacts_end"],
+              setup_s=statistics.median([r["setup_s"] for r in lam]))
+    return lm, jx
 
 
 # ------------------------------------------------------------------ model check
@@ -277,7 +310,7 @@ def main(argv=None):
     out["lammps_dt_source"] = ("dt_scan rerun" if args.lammps_scan else
                                "LAMMPS_NOTES.md dt scan: 0.01 t_c(0.1 m/s)")
 
-    ladder = [1e-6] if args.quick else [1e-7, 1e-6, 1e-5]
+    ladder = [1e-6, 1e-5] if args.quick else [1e-7, 1e-6, 1e-5]
     jaxcoh_dt, scan = jaxcoh_dt_scan(ladder, args.quick)
     out["jaxcoh_dt_scan"] = scan
     if jaxcoh_dt is None:
@@ -288,20 +321,24 @@ def main(argv=None):
         [(1000, 20_000), (10_000, 2000), (100_000, 200)]
     cases = []
     for n, lsteps in sizes:
-        lam = lc.run_box(n, lammps_dt, lsteps)
         k = int(max(5, min(100, 2e5 // n)))
-        jx = jaxcoh_box_speed(n, jaxcoh_dt, repeats, k)
+        lam, jx = box_speeds(n, lammps_dt, lsteps, jaxcoh_dt, k, repeats)
         row = dict(N=n, lammps_dt=lammps_dt, jaxcoh_dt=jaxcoh_dt,
-                   lammps_psps=lam["particle_steps_per_s"], jaxcoh_psps=jx["psps"],
+                   lammps_psps=lam["psps"], jaxcoh_psps=jx["psps"],
                    lammps_sim_s_per_wall_s=lam["sim_s_per_wall_s"],
                    jaxcoh_sim_s_per_wall_s=jx["sim_s_per_wall_s"],
                    ratio=jx["sim_s_per_wall_s"] / lam["sim_s_per_wall_s"],
-                   psps_ratio=jx["psps"] / lam["particle_steps_per_s"],
+                   psps_ratio=jx["psps"] / lam["psps"],
                    lammps_steps=lsteps, lammps_wall_s=lam["wall_s"],
+                   lammps_times=lam["times"], lammps_setup_s=lam["setup_s"],
                    lammps_contacts_end=lam["contacts_end"],
-                   jaxcoh_steps=k, jaxcoh_wall_s=jx["wall_s"],
+                   lammps_sim_time_s=lsteps * lammps_dt,
+                   jaxcoh_steps=k, jaxcoh_wall_s=jx["wall_s"], jaxcoh_times=jx["times"],
+                   jaxcoh_sim_time_s=k * jaxcoh_dt,
                    jaxcoh_compile_s=jx["compile_s"], jaxcoh_status=jx["status"],
-                   jaxcoh_pair_collisions=jx["pair_collisions"])
+                   jaxcoh_pair_collisions=jx["pair_collisions"],
+                   jaxcoh_merges=jx["merges"], repeats=repeats,
+                   timing="interleaved LAMMPS/jaxcoh runs, medians")
         cases.append(row)
         log(f"N={n}: {row}")
     out["cases"] = cases
@@ -309,12 +346,17 @@ def main(argv=None):
     if not args.no_bed:
         out["jaxcoh_bed"] = jaxcoh_bed()
         log(f"jaxcoh bed: {out['jaxcoh_bed']}")
-        if args.quick:
-            out["lammps_bed"] = dict(bed_height=5.55e-6, solid_fraction=0.42,
-                                     source="LAMMPS_NOTES.md (c), not rerun in quick")
-        else:
-            bed = lc.settled_bed(lc.BED_DT_OVER_TC * lc.hertz_contact_time(1.0))
-            out["lammps_bed"] = {k: v for k, v in bed.items() if k != "ke_history"}
+        # cheap (~20-40 s single core): rerun in quick mode too
+        bed = lc.settled_bed(lc.BED_DT_OVER_TC * lc.hertz_contact_time(1.0))
+        out["lammps_bed"] = {k: v for k, v in bed.items() if k != "ke_history"}
+        log(f"lammps bed: {out['lammps_bed']}")
+        # the LAMMPS box has no contacts in its short timed window; the bed's
+        # particle-steps/s is the contact-rich LAMMPS rate (at the bed's coarser dt)
+        bed_psps = out["lammps_bed"].get("particle_steps_per_s")
+        if bed_psps:
+            for c in cases:
+                c["ratio_at_lammps_bed_psps"] = c["jaxcoh_sim_s_per_wall_s"] / (
+                    bed_psps / c["N"] * c["lammps_dt"])
     out["wall_s"] = time.perf_counter() - t_start
     if args.json:
         print(json.dumps(out, default=float))
