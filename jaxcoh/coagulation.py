@@ -166,6 +166,42 @@ def collision_rate(frames, volume, region=None, key="merges"):
     return 0.5 * (t[1:] + t[:-1]), events / (dt * volume)
 
 
+def expected_collisions(kernel, volume, duration, n1, n2=None):
+    """Collisions expected at a constant kernel (count, dimensionless).
+
+    ``(1/2) K n1^2 V t`` within one population (``n2`` None: each pair once) or
+    ``K n1 n2 V t`` between two. Args: ``kernel`` K (m^3/s), ``volume`` V (m^3) in
+    which the events are counted, ``duration`` t (s), number concentrations
+    ``n1``, ``n2`` (1/m^3). Holds while the concentrations stay near their initial
+    values (collision probability per particle over t small).
+    """
+    k = np.asarray(kernel, dtype=float)
+    if n2 is None:
+        return 0.5 * k * float(n1) ** 2 * float(volume) * float(duration)
+    return k * float(n1) * float(n2) * float(volume) * float(duration)
+
+
+def rate_ratio(events, kernel, volume, duration, n1, n2=None):
+    """A measured collision count against a kernel, with its Poisson error.
+
+    Use it on your own runs, e.g. with the merges of :func:`merge_events` located
+    in an inner region (so that walls do not remove partners), against
+    :func:`shear_kernel`, :func:`sedimentation_kernel` or :func:`brownian_kernel`.
+
+    Args:
+      events: collisions counted (summed over frames and batch members).
+      kernel, volume, duration, n1, n2: as :func:`expected_collisions`.
+
+    Returns:
+      dict ``events``, ``expected``, ``ratio`` (events / expected) and ``error``
+      (the ratio's Poisson standard error, sqrt(events) / expected).
+    """
+    events = float(np.sum(events))
+    expected = float(expected_collisions(kernel, volume, duration, n1, n2))
+    return dict(events=events, expected=expected, ratio=events / expected,
+                error=math.sqrt(max(events, 1.0)) / expected)
+
+
 def size_distribution(frames, k=-1):
     """(values, counts): bodies with 1, 2, 3, ... primaries in frame ``k``."""
     n = np.asarray(frames["n_primary"])[..., k, :]

@@ -56,6 +56,12 @@ def test_observables_on_frames():
     assert values.tolist() == [2] and counts.tolist() == [2]
     batched = {k: np.stack([v, v]) for k, v in frames.items()}
     assert cg.agglomerate_count(batched).tolist() == [8, 6, 4]
+    # rates against a kernel: (1/2) K n^2 V t within one population, K n1 n2 V t
+    # (kernel, volume, duration, n1[, n2])
+    assert cg.expected_collisions(2.0, 3.0, 5.0, 7.0) == pytest.approx(735.0)
+    assert cg.expected_collisions(2.0, 3.0, 5.0, 7.0, 11.0) == pytest.approx(2310.0)
+    r = cg.rate_ratio([60, 40], 2.0, 1.0, 1.0, 10.0)
+    assert r["ratio"] == pytest.approx(1.0) and r["error"] == pytest.approx(0.1)
     res = cg.compare(frames, kernel=1.0, volume=4.0)
     assert res["theory"][0] == 4 and res["t_half"] == pytest.approx(2.0)
 
@@ -101,9 +107,12 @@ def _brownian_boxes(sigma, n=125, boxes=16, phi=2e-3, frac=0.5, record=40):
 
 
 @pytest.mark.xfail(run=False, reason=(
-    "failed in the last full run after later changes to the step's contact handling "
-    "(support forces, pair buffer, all-pairs lists for small boxes); 5 minutes of CI "
-    "each run; to be re-validated with issue 9"))
+    "not re-validated (issue 9): a converged count over the first halving with a 2 % "
+    "count error needs ~1e7 particle-steps (events per particle-step ~3 phi sigma^2, "
+    "the stepped rate ~1 - 0.58 sigma: sigma <= 0.1 or an extrapolation in sigma), "
+    "against ~8-30 us per Brownian particle-step on 2 CPU cores: minutes, not one; "
+    "walls also lower the rate over ~sqrt(D12 t) (image sink, R / 2h), so the "
+    "whole-box count below is biased low; see the issue-9 report"))
 def test_brownian_coagulation_follows_smoluchowski():
     """Equal spheres, volume fraction 0.2 %, over the first half of the halving time.
 
@@ -125,3 +134,202 @@ def test_brownian_coagulation_follows_smoluchowski():
     merges_fine = n0 - count[-1]
     merges_coarse = n0 - count2[-1]
     assert merges_coarse < merges_fine, (merges_coarse, merges_fine)
+
+
+# ------------------------------------------------ orthokinetic and sedimentation rates
+# Both tests count the merges of sticking pairs (restitution 0: every contact
+# sticks) between straight-line paths, in many small independent boxes advanced one
+# after another (``lax.map``, so each box's neighbour list rebuilds only when
+# needed), and compare with (1/2) K n^2 V t or K n1 n2 V t.
+#
+# Choices common to both:
+# * volume fraction 0.2 %: a non-overlapping random start raises the pair density at
+#   contact by ~2.5 phi = 0.5 % (hard-sphere g(2a)), below the count error;
+# * the per-particle collision probability over the window is ~3 %, so secondary
+#   collisions (merged bodies meeting again, fewer bodies left) change the count by
+#   less than 1 % (to first order -0.28 p for shear);
+# * walls: only merges located (at the frame after the event) in an inner region
+#   are counted, with margins larger than any partner's travel, so every counted
+#   pair had all its partners available; the concentration is the number over the
+#   volume accessible to centres (a random start is uniform there);
+# * the relative travel per step of a colliding pair is at most 0.4 (r_i + r_j):
+#   the step's time-of-impact search (a quadratic gap model refined by two Newton
+#   steps) accepts some grazing non-contacts at larger steps (+1.6 % of the events
+#   at 0.5 (r_i + r_j), +0.04 % at 0.2, a few 0.1 % here);
+# * the hot loop is compiled at XLA's full backend optimisation (numerics unchanged;
+#   the suite's default -O0 runs it ~2.5x slower).
+FAST = {"xla_backend_optimization_level": 3}
+
+
+def _place(n_boxes, radii, box, seed):
+    """Non-overlapping uniform random centres, one (n, 3) set per box (host).
+
+    Candidates are drawn uniformly over the centre-accessible volume; a candidate
+    overlapping any earlier one is dropped (at 0.2 % volume fraction ~1 % are), the
+    first ``len(radii)`` kept of each radius are used, in the order of ``radii``.
+    """
+    rng = np.random.default_rng(seed)
+    radii = np.asarray(radii, float)
+    box = np.asarray(box, float)
+    kinds, need = np.unique(radii, return_counts=True)
+    out = []
+    for _ in range(n_boxes):
+        r = np.repeat(kinds[::-1], (need[::-1] * 1.1 + 8).astype(int))  # big first
+        x = rng.uniform(r[:, None], box - r[:, None])
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        hit = np.triu(d < 1.0001 * (r[:, None] + r[None]), k=1).any(axis=0)
+        pos = np.zeros((len(radii), 3))
+        for k, m in zip(kinds, need, strict=True):
+            good = np.nonzero(~hit & (r == k))[0]
+            assert len(good) >= m
+            pos[radii == k] = x[good[:m]]
+        out.append(pos)
+    return np.stack(out)
+
+
+def _run_boxes(cfg, p, positions, radii, velocities, n_steps, record, cutoff, skin):
+    """Advance every box ``n_steps`` (``lax.map``); frames with the start prepended."""
+    st0 = jc.init_state(cfg, p, positions[0], radii, velocity=velocities[0])
+    st = jax.tree.map(lambda x: jnp.broadcast_to(x, (len(positions),) + x.shape), st0)
+    st = st.replace(position=jnp.asarray(positions), velocity=jnp.asarray(velocities))
+    nbrs = jc.allocate(cfg, st0, cutoff=cutoff, skin=skin, capacity_multiplier=2.0)
+    step = jc.make_step(cfg)
+
+    def obs(s, t):
+        return dict(alive=s.alive, n_primary=s.n_primary, position=s.position,
+                    radius=s.radius, time=s.time, status=t.status, merges=t.merges)
+
+    def one(s):
+        # the list built for box 0 is rebuilt for this box by its first update
+        return rollout(step, p, s, nbrs, n_steps, record, obs, checkpoint=False)[3]
+
+    f = jax.jit(lambda s: jax.lax.map(one, s), compiler_options=FAST)
+    fr = jax.tree.map(np.asarray, f(st))
+    assert int(np.bitwise_or.reduce(fr["status"].ravel())) == 0
+    first = obs(st, jc.StepInfo(**{k: jnp.zeros(len(positions), jnp.int32)
+                                   for k in ("status", "merges")}, **{
+        k: None for k in ("pair_collisions", "wall_collisions", "merges_soft",
+                          "wall_impulse", "cohesive_impulse", "overlaps",
+                          "max_overlap", "candidates")}))
+    return {k: np.concatenate([np.asarray(first[k])[:, None], fr[k]], axis=1)
+            for k in fr}
+
+
+def test_shear_collision_rate_is_half_kg_n2():
+    """Uniform shear u = (G y', 0, 0): rate (1/2) K_G n^2 with K_G = (32/3) G a^3.
+
+    1 um TiO2 spheres in air, G = 10 1/s: Stokes number G tau_p = 5e-4 (tracers);
+    gravity off and initial velocity equal to the flow, so every path is a straight
+    line at constant x-velocity G y' (the exact drag flight keeps it) until a merge.
+    Flat boxes, H = 12 a high (|y'| <= 5 a: small absolute speeds, so a small
+    neighbour list), 100 a deep, ~447 a long, 256 spheres each (0.2 %); the flow is
+    ramped to zero over 10 a next to the x walls so no sphere reaches them. Strain
+    G t = 6 in 15 steps (relative travel per step <= 0.4 (2a)): collision probability
+    per sphere (8/pi) phi G t = 3 %. Counted region: pair centres 2 a from the y and
+    z walls (a partner differs by less than 2 a in y and z), and 3 a + 6 x 5 a + 10 a
+    from the x walls (any partner's travel plus the ramp). 850 boxes (seed 0) give
+    2590 counted merges (expected 2571, ratio 1.008): Poisson error 2.0 % (with
+    1200 boxes: 3608 against 3629, ratio 0.994 +- 0.017). Checks: ratio within 5 %,
+    and the rate in the first third of the window alone within 3 of its Poisson
+    errors (y' = y - H/2).
+    """
+    a, g_rate, phi, n = 1e-6, 10.0, 2e-3, 256
+    h, lz = 12 * a, 100 * a
+    lx = n * 4 / 3 * math.pi * a**3 / phi / (h * lz)
+    box = np.array([lx, h, lz])
+    ramp, y0 = 10 * a, h / 2
+    strain, steps, boxes = 6.0, 15, 850
+
+    def flow(x, t):
+        w = jnp.clip((x[0] - 2 * a) / ramp, 0.0, 1.0) * jnp.clip(
+            (lx - 2 * a - x[0]) / ramp, 0.0, 1.0)
+        return jnp.zeros_like(x).at[0].set(g_rate * (x[1] - y0) * w)
+
+    p = jc.Params.tio2(dim=3, gravity=np.zeros(3), fluid_density=0.0, restitution=0.0)
+    dt = strain / g_rate / steps
+    cfg = jc.Config(dim=3, box=tuple(box), dt=dt, capacity=n, drag="stokes",
+                    flow=flow, faxen=False, n_rounds=2, wall_rounds=1,
+                    projection_iterations=2, pair_capacity=128)
+    pos = _place(boxes, np.full(n, a), box, seed=0)
+    vel = np.zeros_like(pos)
+    vel[..., 0] = np.asarray(jax.vmap(jax.vmap(lambda q: flow(q, 0.0)))(
+        jnp.asarray(pos)))[..., 0]
+    fr = _run_boxes(cfg, p, pos, a, vel, steps, 5, cutoff=12 * a, skin=10 * a)
+    mx = 2 * a + ramp + strain * (y0 - a) + 3 * a
+    lo = np.array([mx, 2 * a, 2 * a])
+    region = (lo, box - lo)
+    n_conc = n / np.prod(box - 2 * a)
+    v_in = np.prod(box - 2 * lo)
+    k_g = cg.shear_kernel(g_rate, a)
+    assert k_g == pytest.approx(32 / 3 * g_rate * a**3)
+    per_frame = cg.merge_events(fr, region)
+    res = cg.rate_ratio(per_frame, k_g, v_in * boxes, steps * dt, n_conc)
+    first = cg.rate_ratio(per_frame[0], k_g, v_in * boxes, 5 * dt, n_conc)
+    print("shear:", res, "first third:", first)
+    assert res["error"] < 0.022
+    assert abs(res["ratio"] - 1) < 0.05, res
+    assert abs(first["ratio"] - 1) < 3 * first["error"], first
+
+
+def test_differential_sedimentation_rate_is_ks_n1_n2():
+    """Two sizes settling: rate K_S n1 n2 between species, K_S = pi (a1+a2)^2 |v1-v2|.
+
+    TiO2 spheres of 1 and 2 um radius in air with buoyancy, Stokes drag, gravity on,
+    no hydrodynamic interaction (collision efficiency 1). Each starts at its own
+    terminal velocity in an updraft of the mean of the two (so the species move at
+    -+ dv/2: small absolute speeds and margins); the exact drag flight keeps them on
+    straight vertical lines. Equal species never meet, so every first merge is a
+    1-2 pair (merged radius (a1^3 + a2^3)^(1/3)); only those are counted. Cubic
+    boxes of 128 + 128 spheres (0.2 %), dv t = 4.4 (a1 + a2) in 11 steps (0.4
+    (a1 + a2) per step): collision probability of a large sphere n2 K_S t = 2 %.
+    Counted region: merged centres 4 a1 from the side walls (a 1-2 pair's members
+    lie within 0.9 (a1 + a2) of it) and dv t + (a1 + a2) + a1 from the floor and
+    ceiling (the partners' travel). 1400 boxes (seed 1) give 2240 counted merges
+    (expected 2297, ratio 0.975): Poisson error 2.1 %. Checks: ratio within 5 %;
+    merges in the region that are not a single 1-2 pair (secondary) are under 3 %
+    of the counted ones (measured 36).
+    """
+    a2, a1, phi, half = 1e-6, 2e-6, 2e-3, 128
+    radii = np.concatenate([np.full(half, a1), np.full(half, a2)])
+    side = (half * 4 / 3 * math.pi * (a1**3 + a2**3) / phi) ** (1 / 3)
+    box = np.full(3, side)
+    p = jc.Params.tio2(dim=3, restitution=0.0)
+    from jaxcoh import fluid
+
+    vt1 = np.asarray(fluid.terminal_velocity_stokes(p, jnp.asarray(a1)))
+    vt2 = np.asarray(fluid.terminal_velocity_stokes(p, jnp.asarray(a2)))
+    updraft = -0.5 * (vt1 + vt2)
+    p = p.replace(fluid_velocity=jnp.asarray(updraft))
+    dv = float(np.linalg.norm(vt1 - vt2))
+    big_r = a1 + a2
+    steps, boxes = 11, 1400
+    dt = 0.4 * big_r / dv
+    cfg = jc.Config(dim=3, box=tuple(box), dt=dt, capacity=2 * half, drag="stokes",
+                    n_rounds=2, wall_rounds=1, projection_iterations=2,
+                    pair_capacity=128)
+    pos = _place(boxes, radii, box, seed=1)
+    vel = np.where((radii == a1)[None, :, None], updraft + vt1, updraft + vt2)
+    vel = np.broadcast_to(vel, pos.shape).copy()
+    fr = _run_boxes(cfg, p, pos, radii, vel, steps, steps, cutoff=8 * a1,
+                    skin=6 * a1)
+    t_total = steps * dt
+    my = dv * t_total + big_r + a1
+    lo = np.array([4 * a1, my, 4 * a1])
+    inside = cg._region_mask(fr["position"][:, -1], (lo, box - lo))
+    grew = fr["n_primary"][:, -1] > fr["n_primary"][:, 0]
+    r12 = (a1**3 + a2**3) ** (1 / 3)
+    pair12 = grew & fr["alive"][:, -1] & np.isclose(fr["radius"][:, -1], r12,
+                                                    rtol=1e-9)
+    # merges located in the region that are not a single 1-2 pair (secondary)
+    others = int(np.sum(grew & fr["alive"][:, -1] & inside & ~pair12))
+    # centre-accessible volume of each species (a random start is uniform there)
+    n1 = half / np.prod(box - 2 * a1)
+    n2 = half / np.prod(box - 2 * a2)
+    v_in = np.prod(box - 2 * lo)
+    k_s = cg.sedimentation_kernel(a1, a2, vt1, vt2)
+    assert k_s == pytest.approx(math.pi * big_r**2 * dv)
+    res = cg.rate_ratio(np.sum(pair12 & inside), k_s, v_in * boxes, t_total, n1, n2)
+    print("sedimentation:", res, "other merges in the region:", others)
+    assert res["error"] < 0.022
+    assert abs(res["ratio"] - 1) < 0.05, res
+    assert others < 0.03 * res["events"]
