@@ -25,7 +25,8 @@ HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
 RESULTS = os.path.join(HERE, "results")
 
-#: (name, script, extra args); gradient.py is optional (skipped when missing)
+#: (name, script, extra args); gradient.py is optional (skipped when missing).
+#: ``--profile`` (8 more jaxcoh configurations at N = 1e4) is left out of --quick runs.
 SCRIPTS = [
     ("throughput", "throughput.py", ["--profile"]),
     ("reference_seed", "reference_seed.py", []),
@@ -40,6 +41,8 @@ def run_script(name, script, extra, quick, timeout):
     path = os.path.join(HERE, script)
     if not os.path.exists(path):
         return dict(name=name, skipped=f"{script} missing")
+    if quick:
+        extra = [a for a in extra if a != "--profile"]
     cmd = [sys.executable, path, "--json"] + (["--quick"] if quick else []) + extra
     t0 = time.perf_counter()
     try:
