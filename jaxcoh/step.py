@@ -19,6 +19,7 @@ Nothing is checked by raising inside the step: ``info.status`` carries the bits 
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -102,6 +103,24 @@ def _scatter_min(n, index, values, fill=INF):
     return jnp.full((n,), fill, values.dtype).at[index].min(values)
 
 
+def _tie_break(n, pi, pj, tied_i, tied_j):
+    """Among a body's exactly simultaneous earliest pairs, pick the one first in the
+    order of (lower index, higher index): independent of where the pairs sit in the
+    candidate list (whose order changes when the neighbour list is regrown).
+
+    Returns, per candidate, whether it is the pick of body ``pi`` and of body ``pj``.
+    """
+    lo, hi = jnp.minimum(pi, pj), jnp.maximum(pi, pj)
+
+    def pick(key, mask_i, mask_j):
+        best = _scatter_min(n, pi, jnp.where(mask_i, key, n), fill=n)
+        best = jnp.minimum(best, _scatter_min(n, pj, jnp.where(mask_j, key, n), fill=n))
+        return mask_i & (key == best[pi]), mask_j & (key == best[pj])
+
+    t_i, t_j = pick(lo, tied_i, tied_j)
+    return pick(hi, t_i, t_j)
+
+
 def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
 
@@ -147,15 +166,23 @@ def make_step(config: Config):
     n_slots = config.capacity
     n_pairs = config.pairs
 
+    def along(c: _Carry, alpha, u, s, idx=None):
+        """Position (in-step parabola) and exact velocity a time s after each slot's
+        last event; of the slots ``idx`` (s has their shape), or of all slots."""
+        def take(a):
+            return a if idx is None else a[idx]
+
+        pos = take(c.x) + take(u) * s[:, None] + 0.5 * take(alpha) * (s * s)[:, None]
+        lam = take(c.lam)
+        phi1, _ = fluid.flight_factors(lam, s)
+        vel = take(c.v) * jnp.exp(-lam * s)[:, None] + take(c.acc) * phi1[:, None]
+        if config.brownian:
+            vel = vel + thermal(c, s, idx)[1]
+        return pos, vel
+
     def path(c: _Carry, alpha, t):
         """Position and exact velocity of every slot at absolute in-step time t."""
-        s = jnp.maximum(t - c.tp, 0.0)
-        pos = c.x + slope(c) * s[:, None] + 0.5 * alpha * (s * s)[:, None]
-        phi1, _ = fluid.flight_factors(c.lam, s)
-        vel = c.v * jnp.exp(-c.lam * s)[:, None] + c.acc * phi1[:, None]
-        if config.brownian:
-            vel = vel + thermal(c, s)[1]
-        return pos, vel
+        return along(c, alpha, slope(c), jnp.maximum(t - c.tp, 0.0))
 
     def curvature(c: _Carry):
         if config.brownian:
@@ -250,19 +277,38 @@ def make_step(config: Config):
         g1 = _dot(n0, d1)
         g2 = _dot(n0, d2) + (_dot(d1, d1) - g1 * g1) / safe_dist
         smax = dt - t0
-        s = first_root(dist - reach, g1, g2, smax, c.v_rest[pi] + c.v_rest[pj], dt)
-        # Newton on |d(s)|^2 = R^2 (exact for the parabolic paths).
-        for _ in range(2):
-            fin = jnp.isfinite(s) & (s > 0)
-            ss = jnp.where(fin, s, 0.0)
+        gap = dist - reach
+        s_taylor = first_root(gap, g1, g2, smax, c.v_rest[pi] + c.v_rest[pj], dt)
+        # Separated pairs: the root of |d(s)|^2 = R^2 on the parabolic relative path,
+        # from two first guesses (the exact root of the straight path d0 + d1 s, and
+        # the local Taylor model of the gap, which also sees curvature-driven
+        # contacts), refined by Newton and kept only if |d(s)| really reaches R: for
+        # travel per step comparable to R the Taylor model has roots for pairs that
+        # pass each other at a distance.
+        b = _dot(d0, d1)
+        cc = gap * (dist + reach)
+        disc = b * b - _dot(d1, d1) * cc
+        line_ok = (b < 0) & (disc >= 0)
+        den = jnp.sqrt(jnp.where(line_ok, disc, 0.0)) - b
+        s_line = jnp.where(line_ok, cc / jnp.where(line_ok, den, 1.0), INF)
+        tol = 10.0 * math.sqrt(float(jnp.finfo(d0.dtype).eps)) * reach * reach
+
+        def refine(s):
+            fin = jnp.isfinite(s)
+            ss = jnp.clip(jnp.where(fin, s, 0.0), 0.0, smax)
+            for _ in range(3):
+                d = d0 + d1 * ss[:, None] + 0.5 * d2 * (ss * ss)[:, None]
+                fp = 2.0 * _dot(d, d1 + d2 * ss[:, None])
+                f = _dot(d, d) - reach * reach
+                ok = fp < 0
+                ss = jnp.clip(ss - f / jnp.where(ok, fp, -1.0) * ok, 0.0, smax)
             d = d0 + d1 * ss[:, None] + 0.5 * d2 * (ss * ss)[:, None]
-            dd = d1 + d2 * ss[:, None]
             f = _dot(d, d) - reach * reach
-            fp = 2.0 * _dot(d, dd)
-            step_ok = fin & (fp < 0)
-            s_new = ss - f / jnp.where(step_ok, fp, -1.0)
-            good = step_ok & (s_new >= 0) & (s_new <= smax)
-            s = jnp.where(good, s_new, s)
+            hit = fin & (jnp.abs(f) <= tol) & (_dot(d, d1 + d2 * ss[:, None]) <= 0)
+            return jnp.where(hit, ss, INF)
+
+        s = jnp.where(gap <= 0, s_taylor,
+                      jnp.minimum(refine(s_line), refine(s_taylor)))
         ok = pvalid & c.alive[pi] & c.alive[pj]
         return jnp.where(ok, t0 + s, INF)
 
@@ -272,14 +318,7 @@ def make_step(config: Config):
         u = slope(c)
 
         def at(idx):
-            s = t - c.tp[idx]
-            pos = c.x[idx] + u[idx] * s[:, None] + 0.5 * alpha[idx] * (s * s)[:, None]
-            phi1, _ = fluid.flight_factors(c.lam[idx], s)
-            vel = c.v[idx] * jnp.exp(-c.lam[idx] * s)[:, None] + c.acc[idx] * phi1[:,
-                                                                                 None]
-            if config.brownian:
-                vel = vel + thermal(c, s, idx)[1]
-            return pos, vel
+            return along(c, alpha, u, t - c.tp[idx], idx)
 
         xi, vi = at(pi)
         xj, vj = at(pj)
@@ -380,15 +419,12 @@ def make_step(config: Config):
             tp_sg = jax.lax.stop_gradient(t_pair)
             pmin = _scatter_min(n_slots, pi, tp_sg)
             pmin = jnp.minimum(pmin, _scatter_min(n_slots, pj, tp_sg))
-            k = jnp.arange(n_pairs)
-            tie_i = jnp.where(tp_sg == pmin[pi], k, n_pairs)
-            tie_j = jnp.where(tp_sg == pmin[pj], k, n_pairs)
-            win = _scatter_min(n_slots, pi, tie_i, fill=n_pairs)
-            win = jnp.minimum(win, _scatter_min(n_slots, pj, tie_j, fill=n_pairs))
+            win_i, win_j = _tie_break(n_slots, pi, pj, tp_sg == pmin[pi],
+                                      tp_sg == pmin[pj])
             accept_pair = (
                 jnp.isfinite(tp_sg)
                 & (tp_sg <= t_wall_sg[pi]) & (tp_sg <= t_wall_sg[pj])
-                & (win[pi] == k) & (win[pj] == k)
+                & win_i & win_j
             )
             busy = jnp.zeros((n_slots,), bool).at[pi].max(accept_pair)
             busy = busy.at[pj].max(accept_pair)

@@ -16,6 +16,7 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 import jax  # noqa: E402
 
 jax.config.update("jax_enable_x64", True)
-_cache = pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax"
+_cache = os.environ.get("JAXCOH_TEST_JAX_CACHE") or (
+    pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax")
 jax.config.update("jax_compilation_cache_dir", str(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)

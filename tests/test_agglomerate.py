@@ -247,3 +247,39 @@ def test_growth_past_cutoff_reallocates():
     assert res.reallocations >= 1
     assert int(res.totals.merges) > 10
     assert int(res.totals.status) == 0
+
+
+def test_large_travel_per_step_hits_and_misses_exactly():
+    """Travel per step of 1 and 2 contact distances R: a pass at impact parameter
+    1.1 R is no collision (the gap's local Taylor model has a spurious root there),
+    and a hit at 0.5 R happens at the true contact point: frictionless, the struck
+    sphere leaves along the line of centres at impact (exact time of impact)."""
+    cfg = CFG["kh_impulse"]
+    d = 2e-6
+    big_r = d  # contact distance r_i + r_j
+    c = np.full(3, 0.5e-3)
+    states, normals = [], []
+    for travel in (1.0, 2.0):
+        v = travel * big_r / cfg.dt
+        for b in (1.1 * big_r, 0.5 * big_r):
+            xc = np.sqrt(max(big_r**2 - b**2, 0.0))
+            x0 = c + np.array([-xc - 1.5 * v * cfg.dt, b, 0.0])
+            states.append(jc.init_state(cfg, P, [x0, c], d / 2,
+                                        velocity=[[v, 0, 0], [0, 0, 0]]))
+            normals.append(np.array([xc, -b, 0.0]) / big_r)
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *states)
+    q = P.replace(friction=jnp.zeros_like(P.friction))
+    one = jax.tree.map(lambda a: a[0], batch)
+    lst = jc.allocate(cfg, one.replace(velocity=one.velocity * 50))
+    f = compiled_rollout(cfg, 4)
+    s, tot = jax.jit(jax.vmap(lambda st: f(q, st, lst)[:2]))(batch)
+    np.testing.assert_array_equal(np.asarray(tot.pair_collisions), [0, 1, 0, 1])
+    vel = np.asarray(s.velocity)
+    v0 = np.asarray(batch.velocity)
+    np.testing.assert_array_equal(vel[[0, 2]], v0[[0, 2]])
+    for k in (1, 3):
+        struck = vel[k, 1]
+        n_true = normals[k]
+        assert struck @ n_true > 0
+        np.testing.assert_allclose(np.cross(struck, n_true), 0.0,
+                                   atol=1e-9 * np.linalg.norm(struck))
