@@ -45,6 +45,15 @@ def compiled_rollout(config, n_steps, record_every=0, observe=None):
     return f
 
 
+@functools.cache
+def batched_rollout(config, n_steps):
+    """jit ``f(params, states, nbrs) -> (states, totals)`` over a batch of states
+    (vmapped ``compiled_rollout``; cached, so tests that batch the same set-up share
+    one compilation)."""
+    f = compiled_rollout(config, n_steps)
+    return jax.jit(jax.vmap(lambda p, s, n: f(p, s, n)[:2], in_axes=(None, 0, None)))
+
+
 def make_rollout(config, params, state, n_steps, record_every=0, observe=None):
     """``f(params, state) -> (state, totals, records)`` on a list allocated for state."""
     nbrs = jc.allocate(config, state)

@@ -10,7 +10,7 @@ import pytest
 import jaxcoh as jc
 from jaxcoh import agglomerate, contact, initial
 from jaxcoh.simulate import rollout
-from tests._util import compiled_rollout, no_fluid
+from tests._util import batched_rollout, compiled_rollout, no_fluid
 
 RHO, E_MOD, NU, A, DC, E = 4230.0, 230e9, 0.27, 1.5e-19, 0.4e-9, 0.9
 E_STAR = E_MOD / (2 * (1 - NU**2))
@@ -79,9 +79,7 @@ def _outcomes(cfg, d, speeds):
     one = jax.tree.map(lambda a: a[0], batch)
     lst = jc.allocate(cfg, one.replace(radius=one.radius * 1.5,
                                        velocity=one.velocity * 50))
-    f = compiled_rollout(cfg, 4)
-    s, tot, _ = jax.jit(jax.vmap(lambda st: f(P, st, lst)))(batch)
-    return s, tot
+    return batched_rollout(cfg, 4)(P, batch, lst)
 
 
 @pytest.mark.parametrize("crit, vfun", [("kh_impulse", v_crit_kh), ("zhou_li", v_crit_zl)])
@@ -107,7 +105,7 @@ def test_tio2_pair_agglomerates_and_merge_bookkeeping():
     momentum exact, kinetic energy loss = m* |G|^2 / 2."""
     cfg = CFG["kh_impulse"]
     d, v = 1e-6, 0.1
-    batch = _pair_states(cfg, d, [v])
+    batch = _pair_states(cfg, d, [v] * 4)  # batch of 4: the compiled shape shared
     # Give the pair some transverse motion too (oblique merge), momentum stays exact.
     batch = batch.replace(velocity=batch.velocity.at[0, 0, 1].set(0.03))
     s, tot = _outcomes_from(cfg, batch)
@@ -137,8 +135,7 @@ def _outcomes_from(cfg, batch):
     one = jax.tree.map(lambda a: a[0], batch)
     lst = jc.allocate(cfg, one.replace(radius=one.radius * 1.5,
                                        velocity=one.velocity * 50))
-    f = compiled_rollout(cfg, 4)
-    return jax.jit(jax.vmap(lambda st: f(P, st, lst)[:2]))(batch)
+    return batched_rollout(cfg, 4)(P, batch, lst)
 
 
 # ---------------------------------------------------------------- many merges
@@ -271,8 +268,7 @@ def test_large_travel_per_step_hits_and_misses_exactly():
     q = P.replace(friction=jnp.zeros_like(P.friction))
     one = jax.tree.map(lambda a: a[0], batch)
     lst = jc.allocate(cfg, one.replace(velocity=one.velocity * 50))
-    f = compiled_rollout(cfg, 4)
-    s, tot = jax.jit(jax.vmap(lambda st: f(q, st, lst)[:2]))(batch)
+    s, tot = batched_rollout(cfg, 4)(q, batch, lst)
     np.testing.assert_array_equal(np.asarray(tot.pair_collisions), [0, 1, 0, 1])
     vel = np.asarray(s.velocity)
     v0 = np.asarray(batch.velocity)
