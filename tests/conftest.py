@@ -20,3 +20,19 @@ _cache = os.environ.get("JAXCOH_TEST_JAX_CACHE") or (
     pathlib.Path(__file__).resolve().parent.parent / ".pytest_cache" / "jax")
 jax.config.update("jax_compilation_cache_dir", str(_cache))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+
+
+# Longest files first: `make test` hands whole files to two workers (--dist loadfile),
+# so starting the heaviest ones first keeps one worker from finishing alone on a long
+# file at the end (longest-processing-time-first scheduling). Order from per-test
+# timings on this 2-core machine; files not listed keep their order after these.
+_HEAVY_FIRST = (
+    "test_ensemble.py", "test_agglomerate.py", "test_step.py", "test_notebooks.py",
+    "test_coagulation.py", "test_calibrate.py", "test_closed_forms.py",
+    "test_brownian.py", "test_demo.py", "test_cli.py", "test_status.py",
+)
+
+
+def pytest_collection_modifyitems(session, config, items):
+    rank = {name: k for k, name in enumerate(_HEAVY_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
