@@ -32,5 +32,5 @@ __all__ = [
 ]
 
 # Product API (cases, runs on disk).
-from jaxcoh.io import load_run, save_run  # noqa: E402
-from jaxcoh.scenarios import build, load_case  # noqa: E402
+from jaxcoh.io import load_run, save_run  # noqa: E402, F401
+from jaxcoh.scenarios import build, load_case  # noqa: E402, F401

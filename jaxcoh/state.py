@@ -145,7 +145,8 @@ def validate_particles(config: Config, pos, rad, vel, spin, mass) -> None:
         bad = ~np.isfinite(a)
         if bad.any():
             i = int(np.argwhere(bad)[0][0])
-            raise ConfigError(f"{name} of particle {i} is not finite: {np.asarray(a[i]).tolist()!r}")
+            raise ConfigError(
+                f"{name} of particle {i} is not finite: {np.asarray(a[i]).tolist()!r}")
     if np.any(rad <= 0):
         i = int(np.argmax(rad <= 0))
         raise ConfigError(f"radius of particle {i} is {float(rad[i])!r}; must be > 0 (m)")
@@ -165,8 +166,8 @@ def validate_particles(config: Config, pos, rad, vel, spin, mass) -> None:
     if out.any():
         i, k = (int(v) for v in np.argwhere(out)[0])
         raise ConfigError(
-            f"particle {i} at position {pos[i].tolist()} with radius {float(rad[i])!r} lies "
-            f"outside the box [0, {float(box[k])!r}] on axis {k}"
+            f"particle {i} at position {pos[i].tolist()} with radius {float(rad[i])!r} "
+            f"lies outside the box [0, {float(box[k])!r}] on axis {k}"
         )
     i, j, gap = _worst_overlap(pos, rad)
     if i >= 0 and gap < -1e-9 * (rad[i] + rad[j]):
