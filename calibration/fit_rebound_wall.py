@@ -1,4 +1,5 @@
-"""Fit e to particle-wall rebound data (one command): ``python calibration/fit_rebound_wall.py``.
+"""Fit e to particle-wall rebound data, in one command:
+``python calibration/fit_rebound_wall.py``.
 
 Walls carry no cohesion, so these data determine e alone; the report is written under
 ``calibration/out/rebound_wall/``.

@@ -1,8 +1,6 @@
 """Calibration: recovery, intervals, identifiability, gradient correctness (float64)."""
 
-import importlib.util
 import json
-from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -20,7 +18,6 @@ pytestmark = pytest.mark.filterwarnings(
 E_TRUE = 0.83
 RADIUS = 0.5e-6  # 1 um TiO2: v_crit ~ 0.13 m/s at D_c = 0.4 nm (PHYSICS.md 11)
 SPEEDS = np.geomspace(0.25, 2.5, 6)  # m/s, all above v_crit: every pair rebounds
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
