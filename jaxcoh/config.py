@@ -50,6 +50,11 @@ class Config:
         rho_f V Du/Dt of a non-uniform ``flow`` (PHYSICS.md 2.1).
       cunningham: Cunningham slip correction of the drag (sub-micron particles).
       brownian: thermal (Ornstein-Uhlenbeck) forcing at ``Params.temperature``.
+      brownian_bridge: with ``brownian``, also collide pairs whose Brownian path
+        touches inside a step although the in-step path between its end points does
+        not (a random event with the Brownian-bridge crossing probability,
+        PHYSICS.md 14); without it the collision rate converges to the true one
+        only as sqrt(dt).
       porous_merge: size merged agglomerates with ``Params.porosity`` (else compact).
       n_rounds: collision rounds per step (each particle in at most one event a round,
         events accepted in time-of-impact order).
@@ -83,6 +88,7 @@ class Config:
     faxen: bool = True
     cunningham: bool = False
     brownian: bool = False
+    brownian_bridge: bool = True
     porous_merge: bool = False
     n_rounds: int = 4
     wall_rounds: int = 2

@@ -113,6 +113,26 @@ def ou_noise(lam, s, s2, xi1, xi2):
     return noise_x, noise_v
 
 
+def bridge_variance(lam, s, s2):
+    """Variance per component of the part of a Brownian path that the in-step
+    parabola does not resolve, over time s (m^2): ``2 D s w`` with D = s2 / lam and
+    ``w = (1 - E1(c))^2``, c = lam s.
+
+    In the diffusive limit (c >> 1) the path between the step's end points is a
+    Brownian bridge of diffusivity D (w -> 1); in the ballistic limit (c << 1) the
+    path is smooth on the scale of the step and the parabola resolves it (w ~ c^2/4:
+    the unresolved part is the random force acting over the step, variance
+    ~ s2 c s^2, up to an order-one factor). The interpolation between the limits is
+    a model, not an exact result. lam, s, s2: (n,). Written as
+    ``2 s2 s^2 (1 - E1(c))^2 / c``, finite for c -> 0.
+    """
+    c = lam * s
+    small = c < 1e-6
+    cs = jnp.where(small, 1.0, c)
+    w = jnp.where(small, 0.25 * c, (1.0 - _e1(cs)) ** 2 / cs)
+    return 2.0 * s2 * s * s * w
+
+
 def brownian_path(v, lam, a, s, noise_x):
     """Slope u0 and curvature alpha of the in-step parabola of a Brownian particle.
 

@@ -149,6 +149,7 @@ class _Carry:
     cohesive: jax.Array
     xi: jax.Array | None = None  # Brownian: standard normals (2, n, dim) of the step
     kt: jax.Array | None = None  # Brownian: k T (J)
+    ub: jax.Array | None = None  # Brownian bridge: a uniform per candidate pair
 
     def replace(self, **kw):
         return dataclasses.replace(self, **kw)
@@ -293,15 +294,18 @@ def make_step(config: Config):
         s_line = jnp.where(line_ok, cc / jnp.where(line_ok, den, 1.0), INF)
         tol = 10.0 * math.sqrt(float(jnp.finfo(d0.dtype).eps)) * reach * reach
 
+        def clip(s):  # to [0, smax], keeping the root's derivative (straight through)
+            return s + jax.lax.stop_gradient(jnp.clip(s, 0.0, smax) - s)
+
         def refine(s):
             fin = jnp.isfinite(s)
-            ss = jnp.clip(jnp.where(fin, s, 0.0), 0.0, smax)
+            ss = clip(jnp.where(fin, s, 0.0))
             for _ in range(3):
                 d = d0 + d1 * ss[:, None] + 0.5 * d2 * (ss * ss)[:, None]
                 fp = 2.0 * _dot(d, d1 + d2 * ss[:, None])
                 f = _dot(d, d) - reach * reach
                 ok = fp < 0
-                ss = jnp.clip(ss - f / jnp.where(ok, fp, -1.0) * ok, 0.0, smax)
+                ss = clip(ss - f / jnp.where(ok, fp, -1.0) * ok)
             d = d0 + d1 * ss[:, None] + 0.5 * d2 * (ss * ss)[:, None]
             f = _dot(d, d) - reach * reach
             hit = fin & (jnp.abs(f) <= tol) & (_dot(d, d1 + d2 * ss[:, None]) <= 0)
@@ -309,8 +313,42 @@ def make_step(config: Config):
 
         s = jnp.where(gap <= 0, s_taylor,
                       jnp.minimum(refine(s_line), refine(s_taylor)))
+        if config.brownian and config.brownian_bridge:
+            s = jnp.where((gap > 0) & ~jnp.isfinite(s),
+                          bridge(c, d0, d1, d2, reach, smax, pi, pj), s)
         ok = pvalid & c.alive[pi] & c.alive[pj]
         return jnp.where(ok, t0 + s, INF)
+
+    def bridge(c: _Carry, d0, d1, d2, reach, smax, pi, pj):
+        """Time of a Brownian-bridge contact of each separated pair, inf if none.
+
+        A pair whose in-step relative path misses contact may still have touched:
+        the unresolved thermal part of the path (variance V per component,
+        :func:`fluid.bridge_variance` of both bodies) is a Brownian bridge between
+        the step's end points, and a bridge from heights h0 > 0 to h1 > 0 above a
+        plane touches it with probability exp(-2 h0 h1 / V). The plane is the
+        tangent plane of the contact sphere |d| = R at the point of the chord
+        d0 -> d(smax) nearest the origin (every chord point is on its far side);
+        the contact is drawn with the pair's uniform of the step and placed at that
+        nearest point's time. Only pairs with no event earlier in the step are
+        tested (once a body has collided, the rest of its step is no bridge).
+        """
+        d_end = d0 + d1 * smax[:, None] + 0.5 * d2 * (smax * smax)[:, None]
+        q = d_end - d0
+        qq = _dot(q, q)
+        frac = jnp.clip(-_dot(d0, q) / jnp.where(qq > 0, qq, 1.0), 0.0, 1.0)
+        near = d0 + frac[:, None] * q
+        n_near = near / contact.safe_norm(near)[:, None]
+        h0 = _dot(n_near, d0) - reach
+        h1 = _dot(n_near, d_end) - reach
+        var = (fluid.bridge_variance(c.lam[pi], smax, c.kt / c.mass[pi])
+               + fluid.bridge_variance(c.lam[pj], smax, c.kt / c.mass[pj]))
+        arg = 2.0 * jnp.maximum(h0, 0.0) * jnp.maximum(h1, 0.0) / jnp.where(
+            var > 0, var, 1.0)
+        prob = jnp.where(var > 0, jnp.exp(-arg), 0.0)
+        fresh = (c.tp[pi] == 0) & (c.tp[pj] == 0)
+        hit = fresh & (jax.lax.stop_gradient(c.ub) < jax.lax.stop_gradient(prob))
+        return jnp.where(hit, jax.lax.stop_gradient(frac * smax), INF)
 
     def apply_pairs(params: Params, c: _Carry, alpha, pi, pj, t_pair, accept, t_abs):
         t = jnp.where(accept, t_pair, jnp.maximum(c.tp[pi], c.tp[pj]))
@@ -467,6 +505,8 @@ def make_step(config: Config):
             key, sub = jax.random.split(jax.random.wrap_key_data(state.key))
             c = c.replace(
                 xi=jax.random.normal(sub, (2, n_slots, dim), x0.dtype),
+                ub=jax.random.uniform(jax.random.fold_in(sub, 1), (n_pairs,),
+                                      x0.dtype),
                 kt=BOLTZMANN * params.temperature,
                 v_rest=config.rest_factor * dt * contact.safe_norm(
                     jax.lax.stop_gradient(acc - lam[:, None] * fluid.fluid_velocity(
@@ -509,6 +549,15 @@ def make_step(config: Config):
         if config.brownian:
             noise_x, noise_v = thermal(c, dt - c.tp)
             xf, vf = xf + noise_x, vf + noise_v
+            # Walls reflect the thermal excursion left after the step's events (the
+            # reflection principle of a diffusing body at a reflecting wall): a
+            # body whose Brownian path ends beyond a wall is mirrored back, its
+            # normal velocity pointing inwards.
+            r = c.radius[:, None]
+            below, above = xf < r, xf > box - r
+            xf = jnp.where(below, 2.0 * r - xf, jnp.where(above, 2.0 * (box - r) - xf,
+                                                          xf))
+            vf = jnp.where(below, jnp.abs(vf), jnp.where(above, -jnp.abs(vf), vf))
         xf = jnp.where(c.alive[:, None], xf, c.x)
         vf = jnp.where(c.alive[:, None], vf, 0.0)
         outside = c.alive[:, None] & ((xf < 0) | (xf > box))

@@ -140,3 +140,23 @@ def test_noise_is_reproducible_and_differentiable_in_temperature():
     assert g == pytest.approx(fd, rel=1e-6)
     assert g == pytest.approx(float(a) / 293.15, rel=1e-6)  # <x^2> ~ T
     assert float(f(jnp.asarray(0.0))) == 0.0
+
+
+def test_bridge_variance_limits():
+    """The unresolved (bridge) part of the in-step Brownian path: the full Brownian
+    bridge 2 D s in the diffusive limit, a vanishing c^2/4 share of it in the
+    ballistic one, finite and monotone in between (PHYSICS.md 14)."""
+    s2, lam = 2.0, 3.0
+    for c in (1e4, 1e6):
+        s = c / lam
+        assert float(fluid.bridge_variance(jnp.asarray(lam), jnp.asarray(s), s2)) == \
+            pytest.approx(2 * s2 / lam * s, rel=3 / c)
+    for c in (1e-8, 1e-5, 1e-3):
+        s = c / lam
+        var = float(fluid.bridge_variance(jnp.asarray(lam), jnp.asarray(s), s2))
+        assert var == pytest.approx(2 * s2 / lam * s * c * c / 4, rel=2 * c)
+    cs = jnp.logspace(-7, 5, 200)
+    w = fluid.bridge_variance(jnp.full_like(cs, lam), cs / lam, s2) / (2 * s2 / lam *
+                                                                       cs / lam)
+    assert bool(jnp.all(jnp.isfinite(w))) and bool(jnp.all(jnp.diff(w) > 0))
+    assert float(w[-1]) < 1.0

@@ -67,13 +67,18 @@ def test_observables_on_frames():
 
 
 A = 0.25e-6  # primary radius (m)
+# the hot loops are compiled at XLA's full backend optimisation (numerics unchanged;
+# the suite's default -O0 runs them ~2.5x slower)
+FAST = {"xla_backend_optimization_level": 3}
 
 
-def _brownian_boxes(sigma, n=125, boxes=16, phi=2e-3, frac=0.5, record=40):
+def _brownian_boxes(sigma, bridge=True, n=125, boxes=16, phi=2e-3, frac=1.0, record=40):
     """16 independent boxes of 125 equal spheres (uniform random, non-overlapping)
     in a viscous fluid (mu = 1e-3 Pa s: ballistic length 2e-10 m << d, the continuum
-    regime), no gravity, restitution 0 (every contact sticks), vmapped. dt is set by
-    the relative Brownian step per component, sqrt(4 D dt) = sigma * d."""
+    regime; tau = 6e-8 s << dt, the diffusive regime), no gravity, restitution 0
+    (every contact sticks), vmapped, over ``frac`` of the halving time. dt is set by
+    the relative Brownian step per component, sqrt(4 D dt) = sigma * d: the run has
+    1 / (6 phi sigma^2) frac steps (2080 at sigma = 0.2)."""
     vol = n * 4 / 3 * math.pi * A**3 / phi
     side = vol ** (1 / 3)
     p = jc.Params.tio2(dim=3, gravity=np.zeros(3), fluid_viscosity=1e-3,
@@ -84,7 +89,7 @@ def _brownian_boxes(sigma, n=125, boxes=16, phi=2e-3, frac=0.5, record=40):
     t_half = 2 * vol / (k * n)
     n_steps = int(frac * t_half / dt / record) * record
     cfg = jc.Config(dim=3, box=(side,) * 3, dt=dt, capacity=n, drag="stokes",
-                    brownian=True)
+                    brownian=True, brownian_bridge=bridge)
     states = []
     for b in range(boxes):
         rng = np.random.default_rng(b)
@@ -98,42 +103,55 @@ def _brownian_boxes(sigma, n=125, boxes=16, phi=2e-3, frac=0.5, record=40):
     nbrs = jc.allocate(cfg, states[0])
     step = jc.make_step(cfg)
     obs = lambda s, t: dict(alive=s.alive, time=s.time, status=t.status)  # noqa: E731
-    f = jax.jit(jax.vmap(lambda s: rollout(step, p, s, nbrs, n_steps, record, obs)[3]))
+    f = jax.jit(lambda s: jax.lax.map(lambda b: rollout(
+        step, p, b, nbrs, n_steps, record, obs, checkpoint=False)[3], s),
+                compiler_options=FAST)
     fr = jax.tree.map(np.asarray, f(st))
-    assert int(np.bitwise_or.reduce(fr["status"][:, -1])) == 0
+    assert int(np.bitwise_or.reduce(fr["status"], axis=None)) == 0
     t = fr["time"][0]
     count = cg.agglomerate_count(fr)
     return p, t, count, n * boxes, vol * boxes, t_half
 
 
-@pytest.mark.xfail(run=False, reason=(
-    "not re-validated (issue 9): a converged count over the first halving with a 2 % "
-    "count error needs ~1e7 particle-steps (events per particle-step ~3 phi sigma^2, "
-    "the stepped rate ~1 - 0.58 sigma: sigma <= 0.1 or an extrapolation in sigma), "
-    "against ~8-30 us per Brownian particle-step on 2 CPU cores: minutes, not one; "
-    "walls also lower the rate over ~sqrt(D12 t) (image sink, R / 2h), so the "
-    "whole-box count below is biased low; see the issue-9 report"))
 def test_brownian_coagulation_follows_smoluchowski():
-    """Equal spheres, volume fraction 0.2 %, over the first half of the halving time.
+    """Equal sticking spheres at volume fraction 0.2 %, over the first halving of N.
 
-    Cost: 16 boxes x 125 spheres, ~1000 steps (dt with sqrt(4 D dt) = 0.2 d) and ~260
-    (0.4 d). Expected: ~700 merges (count error 2 %). Physics at this volume
-    fraction: Smoluchowski's transient R / sqrt(pi D12 t) raises the merges by ~35 %
-    over the plain N0 / (1 + K n0 t / 2) (4 sqrt(phi) over a full halving), and the
-    stepped simulation misses collisions inside a step (rate ~ 1 - c sqrt(dt)); the
-    walls remove partners from a layer ~d thick (~3 % in a 64 a box). Checks: the
-    count is within 5 % of the transient Smoluchowski solution at every frame past
-    0.1 t_half, and the merges at the coarser dt are fewer (converging from below).
+    Cost: 16 boxes x 125 spheres (2000; ~1000 merges over the halving, count error
+    ~3 %), 920 steps at sigma = sqrt(4 D dt) / d = 0.3 with the Brownian-bridge
+    contacts: ~45 s on two cores. Physics at this volume fraction: Smoluchowski's
+    transient R / sqrt(pi D12 t) raises the merges over the first halving by ~8 %
+    over the constant-kernel N0 / (1 + K n0 t / 2) (PHYSICS.md 14 takes that as
+    holding to a few percent: it does not at 0.2 %), so the count is compared with
+    the transient solution (Smoluchowski 1917; Friedlander, ch. 7): within 5 % at
+    every frame past 0.1 t_half (measured: within 1.8 %; 1094 merges against 1077).
     """
-    p, t, count, n0, vol, t_half = _brownian_boxes(0.2)
+    p, t, count, n0, vol, t_half = _brownian_boxes(0.3)
     theory = cg.monodisperse_count_transient(p, 2 * A, n0, vol, t)
+    assert t[-1] > 0.95 * t_half and theory[-1] < 0.52 * n0
     late = t > 0.1 * t_half
     ratio = count[late] / theory[late]
     assert np.all(np.abs(ratio - 1) < 0.05), ratio
-    _, t2, count2, _, _, _ = _brownian_boxes(0.4)
-    merges_fine = n0 - count[-1]
-    merges_coarse = n0 - count2[-1]
-    assert merges_coarse < merges_fine, (merges_coarse, merges_fine)
+
+
+def test_brownian_rate_converges_as_dt_shrinks():
+    """The stepped Brownian collision rate against dt, over half the halving time.
+
+    Without the bridge contacts a step misses the contacts its end points do not
+    show, so the rate converges from below: merges over the theory's at sigma = 0.5
+    < at 0.25 < 1 (measured 0.784, 0.937). With them the coarse step is already
+    converged: sigma = 0.5 within 5 % of the theory (measured 1.032) where the plain
+    step is more than 15 % low. Cost: 16 x 125 spheres, 80 + 330 + 80
+    steps, three compilations: ~55 s on two cores.
+    """
+    ratio = {}  # merges over the theory's at the run's last frame
+    for sigma, bridge in ((0.5, False), (0.25, False), (0.5, True)):
+        p, t, count, n0, vol, t_half = _brownian_boxes(sigma, bridge, frac=0.5,
+                                                       record=10)
+        theory = n0 - cg.monodisperse_count_transient(p, 2 * A, n0, vol, t[-1])
+        ratio[sigma, bridge] = (n0 - count[-1]) / theory
+    assert ratio[0.5, False] < ratio[0.25, False] < 1, ratio
+    assert ratio[0.5, False] < 0.85, ratio
+    assert abs(ratio[0.5, True] - 1) < 0.05, ratio
 
 
 # ------------------------------------------------ orthokinetic and sedimentation rates
@@ -158,7 +176,6 @@ def test_brownian_coagulation_follows_smoluchowski():
 #   at 0.5 (r_i + r_j), +0.04 % at 0.2, a few 0.1 % here);
 # * the hot loop is compiled at XLA's full backend optimisation (numerics unchanged;
 #   the suite's default -O0 runs it ~2.5x slower).
-FAST = {"xla_backend_optimization_level": 3}
 
 
 def _place(n_boxes, radii, box, seed):

@@ -171,7 +171,8 @@ def test_stack_rests_without_sinking(depth):
 
 def test_pile_settles_and_stays():
     """12 spheres dropped into a 2-D bin settle under gravity (e = 0.5) and stay for
-    1e4 steps: heights do not sink (no overlap beyond 0.2 %, no centre below r)."""
+    1e4 steps: heights do not sink (no pair overlap beyond 0.2 %, no wall overlap
+    beyond the overlap tolerance)."""
     n, r = 12, 0.01
     cfg = jc.Config(dim=2, box=(0.13, 0.5), dt=1e-3, capacity=n, drag="none",
                     cohesion="none", criterion="none")
@@ -190,7 +191,10 @@ def test_pile_settles_and_stays():
         ke.append(float(kinetic_energy(s)))
         assert float(tot.max_overlap) < 2e-3
     x = np.asarray(s.position)
-    assert np.all(x[:, 1] >= r * (1 - 1e-9))
+    # The end-of-step projection corrects overlaps beyond Config.overlap_tolerance
+    # (relative; walls included) and leaves smaller ones: the bottom spheres, pressed
+    # by the pile's pair overlaps (~0.15 %), sit up to ~1e-9 r into the floor.
+    assert np.all(x[:, 1] >= r * (1 - cfg.overlap_tolerance))
     assert np.abs(x - y0).max() < 1e-3 * r  # the pile has not moved (nor sunk)
     pe = float(np.sum(np.asarray(s.mass) * 9.81 * x[:, 1]))
     assert max(ke) < 1e-3 * pe  # residual motion is tiny compared to the pile's weight
