@@ -197,9 +197,20 @@ def all_figures(run, directory, gif: bool = True) -> list[Path]:
         collisions(d, out / "collisions.png"),
         size_distribution(d, out / "sizes.png"),
     ]
+    if d.config.brownian and _equal_start(d):
+        from jaxcoh import coagulation
+
+        paths.append(coagulation.figure(d, out / "coagulation.png"))
     if gif:
         paths.append(animation(d, out / "animation.gif"))
     return paths
+
+
+def _equal_start(d) -> bool:
+    """Whether a run starts with equal spheres (the Smoluchowski comparison applies)."""
+    alive = np.asarray(d.frames["alive"][0], bool)
+    r = np.asarray(d.frames["radius"][0])[alive]
+    return bool(r.size) and bool(np.allclose(r, r[0], rtol=1e-9))
 
 
 def _save(fig, path) -> Path:

@@ -350,3 +350,22 @@ def test_differential_sedimentation_rate_is_ks_n1_n2():
     assert res["error"] < 0.022
     assert abs(res["ratio"] - 1) < 0.05, res
     assert others < 0.03 * res["events"]
+
+
+def test_brownian_case_runs_from_the_cli_with_its_figure(tmp_path):
+    """The built-in ``brownian`` case, shortened to 100 steps (of its 2000), through
+    ``jaxcoh run``: the run saves, its figures include the count against
+    Smoluchowski (``coagulation.png``), and spheres have merged."""
+    from jaxcoh import cli, io, scenarios
+
+    text = scenarios._cases_dir().joinpath("brownian.toml").read_text()
+    assert "duration = 0.08 " in text
+    case = tmp_path / "brownian_short.toml"
+    case.write_text(text.replace("duration = 0.08 ", "duration = 0.004 ")
+                    .replace("chunk_steps = 200 ", "chunk_steps = 100 "))
+    out = tmp_path / "run"
+    assert cli.main(["run", str(case), "--out", str(out), "--quiet"]) == 0
+    png = (out / "coagulation.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+    count = cg.agglomerate_count(io.load_run(out).frames)
+    assert count[0] == 200 and count[-1] < count[0]
