@@ -717,8 +717,8 @@ def fit(problem, params: Params, free: Sequence[str], *, optimizer: str = "adam"
         c0 = (jnp.zeros((), jnp.int32), z, state, jnp.asarray(jnp.inf, z.dtype),
               jnp.zeros((), bool), hist)
         k, z, _, _, done, hist = jax.lax.while_loop(cond, body, c0)
-        for _ in range(polish):
-            z = _lm_step(res_fn, loss_fn, z)
+        if polish:  # one traced LM step, looped (an unrolled loop multiplies the model)
+            z = jax.lax.fori_loop(0, polish, lambda _, z: _lm_step(res_fn, loss_fn, z), z)
         return z, loss_fn(z), hist, k, done
 
     z_all, losses, hist, n_iter, done = jax.jit(jax.vmap(run_one))(z0)
@@ -738,20 +738,30 @@ def fit(problem, params: Params, free: Sequence[str], *, optimizer: str = "adam"
 
 
 def _lm_step(res_fn, loss_fn, z, damping=(1e-6, 1e-3, 1e-1, 1.0)):
-    """One Levenberg-Marquardt step: the best of a few dampings (never worse)."""
-    r = res_fn(z)
-    jac = jax.jacfwd(res_fn)(z)
+    """One Levenberg-Marquardt step: the best of a few dampings (never worse).
+
+    The residuals come with their Jacobian (one forward-mode pass) and the dampings are
+    tried in a ``lax.scan``, so the model appears twice in the traced step, not once
+    per damping.
+    """
+    def with_value(z):
+        r = res_fn(z)
+        return r, r
+
+    jac, r = jax.jacfwd(with_value, has_aux=True)(z)
     jtj = jac.T @ jac
     g = jac.T @ r
     diag = jnp.diag(jtj) + 1e-30
-    best_z, best_l = z, loss_fn(z)
-    for mu in damping:
-        dz = jnp.linalg.solve(jtj + mu * jnp.diag(diag), -g)
-        zn = z + dz
+
+    def trial(best, mu):
+        best_z, best_l = best
+        zn = z + jnp.linalg.solve(jtj + mu * jnp.diag(diag), -g)
         ln = loss_fn(zn)
         better = jnp.isfinite(ln) & (ln < best_l)
-        best_z = jnp.where(better, zn, best_z)
-        best_l = jnp.where(better, ln, best_l)
+        return (jnp.where(better, zn, best_z), jnp.where(better, ln, best_l)), None
+
+    (best_z, _), _ = jax.lax.scan(trial, (z, 0.5 * jnp.mean(r * r)),
+                                  jnp.asarray(damping, z.dtype))
     return best_z
 
 

@@ -89,5 +89,60 @@ plt.show()
 sens_a = ensemble.sensitivity(np.log([g[0] for g in grid]), np.log1p(rate))
 print("d ln(1 + rate) / d ln A over the batch:", round(float(sens_a["slope"]), 3),
       "+-", round(float(sens_a["stderr"]), 3) if np.isfinite(sens_a["stderr"]) else "n/a")
+
+# %% md
+## Brownian coagulation of sub-micron TiO2 in still air (PHYSICS.md 14)
+
+The built-in `brownian` case (`jaxcoh run brownian` writes the same comparison as
+`coagulation.png`): 200 equal 0.5 µm spheres at volume fraction 0.2 %, no air current, no
+gravity, Cunningham slip, every contact sticks. Several boxes (one seed each: placement and
+noise) run side by side (`lax.map`, so each box rebuilds its neighbour list only when it
+needs to), and the total count is compared with Smoluchowski: the constant kernel
+N₀/(1 + K_B n₀ t/2), and his transient solution (the term R/√(π D₁₂ t), which at 0.2 %
+adds ~8 % to the merges of the first halving). The Brownian-bridge contacts
+(`Config.brownian_bridge`, on by default) make the stepped rate converged at this dt (a
+relative Brownian step of 0.2 diameters). Quick mode: 2 boxes, a quarter of the run.
+
+# %%
+import jaxcoh as jc
+from jaxcoh import coagulation
+from jaxcoh.simulate import rollout
+
+bcase = scenarios.load_case("brownian")
+B_SEEDS = [1, 2] if QUICK else list(range(1, 9))
+cases = [bcase.override(case={"seed": s}) for s in B_SEEDS]
+built = [scenarios.build(c) for c in cases]
+bcfg, bp = built[0][0], built[0][1]
+bstates = jax.tree.map(lambda *x: jax.numpy.stack(x), *[b[2] for b in built])
+b_steps = bcase.n_steps // 4 if QUICK else bcase.n_steps
+d_b = 2 * float(built[0][2].radius[0])
+# cutoff: 2 r plus twice the largest in-step reach, which the thermal slope sets here
+# (allocate's default sizes it from the initial velocities only; `jaxcoh run` regrows it)
+bnbrs = jc.allocate(bcfg, built[0][2], cutoff=6 * d_b)
+bstep = jc.make_step(bcfg)
+bobs = lambda s, t: dict(alive=s.alive, time=s.time, status=t.status)
+brun = jax.jit(lambda s: jax.lax.map(lambda b: rollout(
+    bstep, bp, b, bnbrs, b_steps, 20, bobs, checkpoint=False)[3], s))
+bfr = jax.tree.map(np.asarray, brun(bstates))
+assert int(np.bitwise_or.reduce(bfr["status"], axis=None)) == 0
+t_b = np.concatenate([[0.0], bfr["time"][0]])
+count = np.concatenate([[len(B_SEEDS) * int(built[0][2].n_alive)],
+                        coagulation.agglomerate_count(bfr)])
+vol_b = len(B_SEEDS) * float(np.prod(bcfg.box))
+k_b = coagulation.brownian_kernel(bp, d_b, cunningham=bcfg.cunningham)
+plain = coagulation.monodisperse_count(count[0], k_b, vol_b, t_b)
+trans = coagulation.monodisperse_count_transient(bp, d_b, count[0], vol_b, t_b,
+                                                 cunningham=bcfg.cunningham)
+fig, ax = plt.subplots(figsize=(6, 3.6))
+ax.plot(t_b * 1e3, count, "k.", ms=3, label=f"jaxcoh ({len(B_SEEDS)} boxes)")
+ax.plot(t_b * 1e3, plain, "C0-", label="N0 / (1 + K_B n0 t / 2)")
+ax.plot(t_b * 1e3, trans, "C1--", label="with Smoluchowski's transient")
+ax.set_xlabel("t (ms)"); ax.set_ylabel("agglomerates (all boxes)"); ax.legend(fontsize=8)
+ax.set_title("Brownian coagulation, 0.5 um TiO2, phi = 0.2 %")
+plt.show()
+print(f"K_B = {k_b:.3e} m^3/s; merges {count[0] - count[-1]} against "
+      f"{count[0] - trans[-1]:.0f} (transient) and {count[0] - plain[-1]:.0f} "
+      f"(constant kernel) at t = {t_b[-1] * 1e3:.0f} ms; count / transient at the end "
+      f"{count[-1] / trans[-1]:.3f}")
 print(f"notebook wall time {time.perf_counter() - T0:.0f} s")
 '''
