@@ -76,7 +76,8 @@ def _brownian_boxes(sigma, bridge=True, n=125, boxes=16, phi=2e-3, frac=1.0, rec
     """16 independent boxes of 125 equal spheres (uniform random, non-overlapping)
     in a viscous fluid (mu = 1e-3 Pa s: ballistic length 2e-10 m << d, the continuum
     regime; tau = 6e-8 s << dt, the diffusive regime), no gravity, restitution 0
-    (every contact sticks), vmapped, over ``frac`` of the halving time. dt is set by
+    (every contact sticks), one box after another (``lax.map``), over ``frac`` of
+    the halving time. dt is set by
     the relative Brownian step per component, sqrt(4 D dt) = sigma * d: the run has
     1 / (6 phi sigma^2) frac steps (2080 at sigma = 0.2)."""
     vol = n * 4 / 3 * math.pi * A**3 / phi
@@ -140,8 +141,8 @@ def test_brownian_rate_converges_as_dt_shrinks():
     show, so the rate converges from below: merges over the theory's at sigma = 0.5
     < at 0.25 < 1 (measured 0.784, 0.937). With them the coarse step is already
     converged: sigma = 0.5 within 5 % of the theory (measured 1.032) where the plain
-    step is more than 15 % low. Cost: 16 x 125 spheres, 80 + 330 + 80
-    steps, three compilations: ~55 s on two cores.
+    step is more than 15 % low. Cost: 16 x 125 spheres, 160 + 660 + 160
+    steps, three compilations: ~45-60 s on two cores.
     """
     ratio = {}  # merges over the theory's at the run's last frame
     for sigma, bridge in ((0.5, False), (0.25, False), (0.5, True)):
