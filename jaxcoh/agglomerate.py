@@ -1,7 +1,7 @@
 """Agglomeration: merging a sticking pair into one slot (PHYSICS.md 5, 6).
 
 The criterion itself (``kh_impulse`` or ``zhou_li``, never both) is
-:func:`jaxcoh.contact.stick_margin`; this module builds the merged body. Mass,
+:mod:`jaxcoh.cohesion`; this module builds the merged body. Mass,
 momentum, centre of mass and angular momentum about the new centre of mass are
 conserved; the size is volume-conserving (compact sphere) or, with
 ``Config.porous_merge``, the envelope of the solid mass at ``Params.porosity``.
@@ -16,7 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcoh import contact
+from jaxcoh import cohesion, contact
 from jaxcoh.config import Config
 from jaxcoh.params import Params
 
@@ -59,17 +59,15 @@ def merge_pair(config: Config, params: Params, x1, v1, w1, m1, r1, x2, v2, w2, m
 
 
 def critical_velocity(config: Config, params: Params, m1, m2, r1, r2) -> float:
-    """Approach speed below which a head-on pair sticks (PHYSICS.md 11), host-side.
+    """Approach speed below which a head-on pair sticks (docs/physics.md 11), host-side.
 
-    Closed form for ``kh_impulse``: v_crit = (C / (e m*))^(5/6) with
-    J_c = C v^(-1/5); for ``zhou_li``: beta(v_crit) = 1, beta ~ v^(-6/5).
+    From the cohesion law ``config`` selects (:mod:`jaxcoh.cohesion`): for
+    ``kh_impulse`` v_crit = (C / (e m*))^(5/6) with J_c = C v^(-1/5); for ``zhou_li``
+    beta(v_crit) = 1, beta ~ v^(-6/5).
     """
-    v_ref = 1.0
-    margin = float(contact.stick_margin(config, params, jnp.asarray(m1), jnp.asarray(m2),
-                                        jnp.asarray(r1), jnp.asarray(r2),
-                                        jnp.asarray(v_ref)))
-    # margin(v) = margin(1) - (6/5) ln v for both criteria.
-    return float(np.exp(margin / 1.2))
+    law = cohesion.resolve(config)
+    return float(law.critical_velocity(params, jnp.asarray(m1), jnp.asarray(m2),
+                                       jnp.asarray(r1), jnp.asarray(r2)))
 
 
 def size_distribution(state, bins=None):

@@ -8,21 +8,14 @@ from the particle towards the wall), ``G = v1 - v2``, ``v_n = n . G > 0`` on app
 
 from __future__ import annotations
 
-import math
-
-import jax
 import jax.numpy as jnp
 
+from jaxcoh import cohesion
 from jaxcoh.config import Config
 from jaxcoh.params import Params
 
-#: Hertz contact-time constant: t_c = HERTZ_TIME (m*^2 / (R* E*^2 v))^(1/5).
-#: 2 * (2/5) B(2/5, 1/2) (15/16)^(2/5) = 2.8683 (PHYSICS.md 4.2, 10.11).
-HERTZ_TIME = (
-    2.0 * 0.4 * math.gamma(0.4) * math.gamma(0.5) / math.gamma(0.9) * (15.0 / 16.0) ** 0.4
-)
-#: The seed paper's literal constant in S10 (= 2.868 / 12 rounded).
-SEED_CONSTANT = 0.238
+HERTZ_TIME = cohesion.HERTZ_TIME
+SEED_CONSTANT = cohesion.SEED_CONSTANT
 
 
 def safe_norm(x, axis=-1, keepdims=False):
@@ -57,89 +50,27 @@ def reduced(a, b):
     return a * b / (a + b)
 
 
-def _log_hertz_time(m_eff, r_eff, e_star, v_n):
-    """ln t_c, computed in logs so micron-scale m*^2 / E*^2 never underflows."""
-    return math.log(HERTZ_TIME) + 0.2 * (
-        2.0 * jnp.log(m_eff) - jnp.log(r_eff) - 2.0 * jnp.log(e_star) - jnp.log(v_n)
-    )
-
-
+# The cohesion functions of a Config, kept as thin wrappers over the law objects of
+# :mod:`jaxcoh.cohesion` (where the physics lives).
 def log_cohesive_impulse(config: Config, params: Params, m1, m2, r1, r2, v_n):
-    """ln J_c (N s) of a pair at approach speed v_n (PHYSICS.md 4.2).
-
-    ``consistent``: J_c = A R* / (6 D_c^2) * 2.868 (m*^2 / (R* E*^2 v_n))^(1/5).
-    ``seed_literal``: J_c = 0.238 (m^2 / (E*^2 v_n))^(1/5) A r^(4/5) / D_c^2 with the
-    pair means of m and r standing for the paper's single-particle m and r.
-    v_n is floored at ``config.v_min`` (J_c ~ v_n^(-1/5) is singular at 0).
-    """
-    v = jnp.maximum(v_n, config.v_min)
-    e_star = params.effective_modulus
-    # ln(A / D_c^2) from the ratio itself: (A, D_c) -> (4A, 2D_c) is then bit-exact.
-    log_a_over_d2 = jnp.log(params.hamaker / params.contact_distance**2)
-    if config.cohesion == "seed_literal":
-        m = 0.5 * (m1 + m2)
-        r = 0.5 * (r1 + r2)
-        return (
-            math.log(SEED_CONSTANT)
-            + 0.2 * (2.0 * jnp.log(m) - 2.0 * jnp.log(e_star) - jnp.log(v))
-            + log_a_over_d2
-            + 0.8 * jnp.log(r)
-        )
-    m_eff = reduced(m1, m2)
-    r_eff = reduced(r1, r2)
-    log_force = log_a_over_d2 + jnp.log(r_eff) - math.log(6.0)
-    return log_force + _log_hertz_time(m_eff, r_eff, e_star, v)
+    """ln J_c (N s) of the K&H impulse (consistent or seed-literal) of ``config``."""
+    literal = config.cohesion == "seed_literal"
+    law = cohesion.KosinskiHoffmann(v_min=config.v_min, literal=literal)
+    return law.log_impulse(params, m1, m2, r1, r2, v_n)
 
 
 def cohesive_impulse(config: Config, params: Params, m1, m2, r1, r2, v_n):
-    """J_c (N s), zero when cohesion is off or A = 0."""
-    if config.cohesion == "none":
-        return jnp.zeros_like(v_n)
-    has = params.hamaker > 0
-    safe = params.replace(hamaker=jnp.where(has, params.hamaker, 1.0))
-    return jnp.where(has, jnp.exp(log_cohesive_impulse(config, safe, m1, m2, r1, r2,
-                                                        v_n)), 0.0)
-
-
-def log_zhou_li_beta(config: Config, params: Params, m1, m2, r1, r2, v_n):
-    """ln beta, beta = F_c / F_coll (PHYSICS.md 5).
-
-    F_c = A R* / (6 delta^2) with delta = D_c; F_coll is the Hertz peak force
-    K^(2/5) (5 m* v^2 / 4)^(3/5), K = (4/3) E* sqrt(R*).
-    """
-    v = jnp.maximum(v_n, config.v_min)
-    m_eff = reduced(m1, m2)
-    r_eff = reduced(r1, r2)
-    log_fc = (jnp.log(params.hamaker / params.contact_distance**2)
-              + jnp.log(r_eff) - math.log(6.0))
-    log_k = math.log(4.0 / 3.0) + jnp.log(params.effective_modulus) + 0.5 * jnp.log(r_eff)
-    log_fmax = 0.4 * log_k + 0.6 * (math.log(1.25) + jnp.log(m_eff) + 2.0 * jnp.log(v))
-    return log_fc - log_fmax
+    """J_c (N s) of the law ``config`` selects, zero when cohesion is off or A = 0."""
+    return cohesion.resolve(config).cohesive_impulse(params, m1, m2, r1, r2, v_n)
 
 
 def stick_margin(config: Config, params: Params, m1, m2, r1, r2, v_n):
-    """Log margin of the agglomeration criterion; the pair sticks when it is > 0.
-
-    ``kh_impulse``: ln(J_c / (e m* v_n)) (J_c >= e m* v_n: the normal relative velocity
-    after the impulses is not separating). ``zhou_li``: ln beta. ``none``: -inf.
-    """
-    if config.criterion == "none" or config.cohesion == "none":
-        return jnp.full_like(v_n, -jnp.inf)
-    has = params.hamaker > 0
-    safe = params.replace(hamaker=jnp.where(has, params.hamaker, 1.0))
-    if config.criterion == "zhou_li":
-        margin = log_zhou_li_beta(config, safe, m1, m2, r1, r2, v_n)
-    else:
-        v = jnp.maximum(v_n, config.v_min)
-        e = jnp.maximum(params.restitution, 1e-12)
-        log_jc = log_cohesive_impulse(config, safe, m1, m2, r1, r2, v_n)
-        margin = log_jc - jnp.log(e * reduced(m1, m2) * v)
-    return jnp.where(has, margin, -jnp.inf)
+    """Log margin of the agglomeration criterion of ``config`` (see
+    :meth:`jaxcoh.cohesion.CohesionLaw.stick_margin`); -inf when it never sticks."""
+    return cohesion.resolve(config).stick_margin(params, m1, m2, r1, r2, v_n)
 
 
-def relaxed_stick(params: Params, margin):
-    """Sigmoid of the stick margin: the differentiable (soft) stick probability."""
-    return jax.nn.sigmoid(margin / params.stick_temperature)
+relaxed_stick = cohesion.relaxed_stick
 
 
 def impulse(n, g_c, v_n, m_eff, e, f, j_c, net_load: bool = False):

@@ -24,7 +24,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jaxcoh import agglomerate, contact, fluid
+from jaxcoh import agglomerate, cohesion, contact, fluid
 from jaxcoh.config import Config
 from jaxcoh.errors import Status
 from jaxcoh.neighbors import Neighbors
@@ -166,6 +166,7 @@ def make_step(config: Config):
     box = jnp.asarray(config.box)
     n_slots = config.capacity
     n_pairs = config.pairs
+    law = cohesion.resolve(config)
 
     def along(c: _Carry, alpha, u, s, idx=None):
         """Position (in-step parabola) and exact velocity a time s after each slot's
@@ -371,21 +372,14 @@ def make_step(config: Config):
         resting = v_n <= c.v_rest[pi] + c.v_rest[pj]
         e = jnp.where(resting, 0.0, params.restitution)
         m_eff = contact.reduced(mi, mj)
-        j_c = contact.cohesive_impulse(config, params, mi, mj, ri, rj, v_n)
-        margin = contact.stick_margin(config, params, mi, mj, ri, rj, v_n)
-        if config.criterion == "zhou_li":
-            stick = margin > 0
-        else:
-            stick = margin >= 0
-        soft = contact.relaxed_stick(params, margin)
-        merge = accept & stick & config.merge & (config.criterion != "none")
-        # Without a merge the cohesive impulse can at most stop the separation. Under
-        # the Zhou-Li criterion the K&H impulse is not stacked on it (PHYSICS.md 5):
-        # a pair with beta <= 1 separates with its restitution.
-        if config.criterion == "zhou_li":
-            j_c_applied = jnp.zeros_like(j_c)
-        else:
-            j_c_applied = jnp.minimum(j_c, e * m_eff * v_n)
+        j_c = law.cohesive_impulse(params, mi, mj, ri, rj, v_n)
+        margin = law.stick_margin(params, mi, mj, ri, rj, v_n)
+        stick = law.sticks(margin)
+        soft = cohesion.relaxed_stick(params, margin)
+        merge = accept & stick & config.merge & law.merges
+        # Without a merge the cohesive impulse can at most stop the separation (the
+        # law's applied impulse; Zhou-Li applies none: PHYSICS.md 5).
+        j_c_applied = law.applied_impulse(params, mi, mj, ri, rj, v_n, e, j_c)
         g_c = g + ri[:, None] * contact.cross_wn(wi, n) + rj[:, None] * \
             contact.cross_wn(wj, n)
         j = contact.impulse(n, g_c, v_n, m_eff, e, params.friction, j_c_applied,
