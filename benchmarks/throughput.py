@@ -109,7 +109,8 @@ def box_side(dim, n, fraction=None, diameter=DIAMETER):
     return (n * vol / fraction) ** (1.0 / dim)
 
 
-def make_case(dim, n, *, dt=DT, fraction=None, speed=SPEED, seed=0, **config_kw):
+def make_case(dim, n, *, dt=DT, fraction=None, speed=SPEED, seed=0, sized=True,
+              **config_kw):
     """(config, params, state, nbrs) of N 1 um TiO2 spheres in a closed box in air."""
     side = box_side(dim, n, fraction)
     kw = dict(drag="stokes")
@@ -122,6 +123,9 @@ def make_case(dim, n, *, dt=DT, fraction=None, speed=SPEED, seed=0, **config_kw)
     vel = rng.normal(0.0, speed, (n, dim))
     state = jc.init_state(config, params, pos, radius, velocity=vel, seed=seed)
     nbrs = allocate(config, state)
+    if sized:
+        # What jaxcoh.simulate.run does: buffers sized from the initial state (x2).
+        config = simulate.sized(config, params, state, nbrs)
     return config, params, state, nbrs
 
 
@@ -248,8 +252,9 @@ def profile(dim, n, quick, repeats, only=None):
         "n_rounds=1": dict(n_rounds=1),
         "n_rounds=8": dict(n_rounds=8),
         "wall_rounds=0": dict(wall_rounds=0),
-        "pair_capacity=2%N": dict(pair_capacity=max(64, n // 50)),
-        "pair_capacity=N": dict(pair_capacity=n),
+        "unsized buffers (2N)": dict(pair_capacity=2 * n, contact_capacity=2 * n),
+        "cohesion and merges off": dict(cohesion="none", criterion="none"),
+        "resting solvers off": dict(projection_iterations=0),
         "projection_iterations=2": dict(projection_iterations=2),
         "drag=none": dict(drag="none"),
     }

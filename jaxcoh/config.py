@@ -62,6 +62,11 @@ class Config:
       pair_capacity: size of the buffer of pairs that can touch within one step;
         0 picks ``max(64, 2 capacity)`` (at most all pairs), enough for dense,
         touching packings. Overflow is a status bit (``run`` grows it).
+      contact_capacity: size of the buffer of touching pairs that the resting-contact
+        solvers, friction and the overlap projection work on; 0 picks the candidate
+        buffer's size (always enough). :func:`jaxcoh.simulate.run` sizes both
+        buffers from what the initial state needs (``sized``) and grows them on
+        overflow (a status bit).
       rest_factor: a contact whose approach speed is below ``rest_factor * |a_n| * dt``
         (a_n: the normal acceleration pressing it on) is resting: it is made
         inelastic and the pressing acceleration is carried by the contact.
@@ -93,6 +98,7 @@ class Config:
     n_rounds: int = 4
     wall_rounds: int = 2
     pair_capacity: int = 0
+    contact_capacity: int = 0
     rest_factor: float = 2.0
     overlap_tolerance: float = 1e-6
     projection_iterations: int = 8
@@ -134,6 +140,10 @@ class Config:
             raise ConfigError(
                 f"Config.pair_capacity={self.pair_capacity!r}: must be an int >= 0"
             )
+        if not (isinstance(self.contact_capacity, int) and self.contact_capacity >= 0):
+            raise ConfigError(
+                f"Config.contact_capacity={self.contact_capacity!r}: must be an int >= 0"
+            )
         for name in ("rest_factor", "overlap_tolerance", "v_min"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v >= 0):
@@ -160,6 +170,13 @@ class Config:
             return self.pair_capacity
         n = self.capacity
         return max(min(max(64, 2 * n), n * (n - 1) // 2), 1)
+
+    @property
+    def contacts(self) -> int:
+        """Resolved size of the touching-pair buffer."""
+        if self.contact_capacity:
+            return min(self.contact_capacity, self.pairs)
+        return self.pairs
 
     def replace(self, **changes) -> Config:
         """A copy with some fields changed (validated again)."""

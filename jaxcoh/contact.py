@@ -73,13 +73,27 @@ def stick_margin(config: Config, params: Params, m1, m2, r1, r2, v_n):
 relaxed_stick = cohesion.relaxed_stick
 
 
+def stick_or_slide(g_ct, m_eff, bound):
+    """Tangential impulse that stops the contact-point slip G_ct, or slides.
+
+    PHYSICS.md 3: the sticking impulse -(2/7) m* G_ct applies when
+    (2/7) m* |G_ct| <= ``bound`` (f times the normal load); otherwise the contact
+    slides with -bound t, t = G_ct / |G_ct| (zero slip: zero impulse, double-where).
+    """
+    slip = safe_norm(g_ct)
+    stick = (2.0 / 7.0) * m_eff * slip <= bound
+    t = g_ct / jnp.where(slip > 0, slip, 1.0)[..., None]
+    return jnp.where(stick[..., None], -(2.0 / 7.0) * m_eff[..., None] * g_ct,
+                     -bound[..., None] * t)
+
+
 def impulse(n, g_c, v_n, m_eff, e, f, j_c, net_load: bool = False):
     """Impulse J on particle 1 of a colliding pair (or a particle at a wall).
 
     PHYSICS.md 3 and 4.1: J = (J_c - (1+e) m* v_n) n + J_t, with the sticking
     tangential impulse -(2/7) m* G_ct when (2/7) m* |G_ct| <= f P, else the sliding
-    one -f P t. P = (1+e) m* v_n + J_c (the paper's convention) or, with
-    ``net_load``, max((1+e) m* v_n - J_c, 0).
+    one -f P t (:func:`stick_or_slide`). P = (1+e) m* v_n + J_c (the paper's
+    convention) or, with ``net_load``, max((1+e) m* v_n - J_c, 0).
 
     Args:
       n: unit normal from 1 to 2 (..., dim).
@@ -91,12 +105,5 @@ def impulse(n, g_c, v_n, m_eff, e, f, j_c, net_load: bool = False):
     p_rest = (1.0 + e) * m_eff * v_n
     load = jnp.maximum(p_rest - j_c, 0.0) if net_load else p_rest + j_c
     g_ct = g_c - jnp.sum(g_c * n, axis=-1, keepdims=True) * n
-    slip = safe_norm(g_ct)
-    stick = (2.0 / 7.0) * m_eff * slip <= f * load
-    t = g_ct / jnp.where(slip > 0, slip, 1.0)[..., None]
-    j_t = jnp.where(
-        stick[..., None],
-        -(2.0 / 7.0) * m_eff[..., None] * g_ct,
-        -(f * load)[..., None] * t,
-    )
+    j_t = stick_or_slide(g_ct, m_eff, f * load)
     return (j_c - p_rest)[..., None] * n + j_t

@@ -45,8 +45,7 @@ from jaxcoh.step import StepInfo, make_step
 AXIS = "batch"
 """Name of the mesh axis the batch is sharded over."""
 
-_REALLOC_BITS = (
-    Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL | Status.PAIR_OVERFLOW)
+_REALLOC_BITS = simulate.REGROW_BITS
 _ERROR_BITS = Status.NONFINITE | Status.OUTSIDE_BOX
 
 
@@ -527,10 +526,11 @@ class Ensemble:
                 host_state = jax.tree.map(_host, s_dev)
                 host_state = _take(host_state, np.arange(size))
                 union = Status(int(np.bitwise_or.reduce(status[bad])))
-                if union & Status.PAIR_OVERFLOW:
-                    cand = int(_host(tot.candidates)[:size].max())
-                    self._build(config.replace(
-                        pair_capacity=max(2 * config.pairs, 2 * cand)))
+                grown = simulate.grow_buffers(
+                    config, union, int(_host(tot.candidates)[:size].max()),
+                    int(_host(tot.contacts)[:size].max()))
+                if grown != config:
+                    self._build(grown)
                     config = self.config
                 if union & Status.CUTOFF_TOO_SMALL:
                     need = max(nb.required_cutoff(config, s)

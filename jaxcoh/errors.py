@@ -24,6 +24,8 @@ class Status(enum.IntFlag):
     """A particle centre left the box by more than its radius."""
     PAIR_OVERFLOW = 16
     """More pairs could touch within the step than the candidate buffer holds."""
+    CONTACT_OVERFLOW = 32
+    """More pairs touched than the resting-contact buffer holds."""
 
 
 class JaxcohError(Exception):

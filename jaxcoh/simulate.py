@@ -12,6 +12,7 @@ saved start on overflow, and raises a typed error with a readable message otherw
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import time as _time
 from collections.abc import Callable
@@ -25,35 +26,17 @@ from jaxcoh.config import Config
 from jaxcoh.errors import NeighborListOverflow, SimulationError, Status, describe_status
 from jaxcoh.params import Params
 from jaxcoh.state import ParticleState
-from jaxcoh.step import StepInfo, make_step
+from jaxcoh.step import StepInfo, make_counts, make_step
 
 
 def zero_info(config: Config, dtype=None) -> StepInfo:
     """An empty :class:`StepInfo` to accumulate into."""
-    dtype = dtype or jnp.result_type(float)
-    i32 = jnp.zeros((), jnp.int32)
-    return StepInfo(
-        status=i32, pair_collisions=i32, wall_collisions=i32, merges=i32,
-        merges_soft=jnp.zeros((), dtype), wall_impulse=jnp.zeros((config.dim,), dtype),
-        cohesive_impulse=jnp.zeros((config.capacity,), dtype), overlaps=i32,
-        max_overlap=jnp.zeros((), dtype), candidates=i32,
-    )
+    return StepInfo.zeros(config.dim, config.capacity, dtype)
 
 
 def accumulate(total: StepInfo, info: StepInfo) -> StepInfo:
-    """Totals over steps: counters summed, status OR-ed, maxima kept."""
-    return StepInfo(
-        status=total.status | info.status,
-        pair_collisions=total.pair_collisions + info.pair_collisions,
-        wall_collisions=total.wall_collisions + info.wall_collisions,
-        merges=total.merges + info.merges,
-        merges_soft=total.merges_soft + info.merges_soft,
-        wall_impulse=total.wall_impulse + info.wall_impulse,
-        cohesive_impulse=total.cohesive_impulse + info.cohesive_impulse,
-        overlaps=total.overlaps + info.overlaps,
-        max_overlap=jnp.maximum(total.max_overlap, info.max_overlap),
-        candidates=jnp.maximum(total.candidates, info.candidates),
-    )
+    """Totals over steps: each field as it declares (see :class:`StepInfo`)."""
+    return total.accumulate(info)
 
 
 def default_observe(state: ParticleState, total: StepInfo):
@@ -98,11 +81,7 @@ def rollout(
       :class:`StepInfo` (status OR-ed over steps) and the stacked records (or None).
     """
     observe = observe or default_observe
-    total0 = StepInfo(
-        **{f.name: jnp.zeros_like(getattr(_info_template(step, params, state, nbrs),
-                                          f.name))
-           for f in dataclasses.fields(StepInfo)}
-    )
+    total0 = jax.tree.map(jnp.zeros_like, _info_template(step, params, state, nbrs))
 
     def one(carry, _):
         s, n, tot = carry
@@ -156,7 +135,13 @@ class RunResult:
 
 
 class Runner:
-    """Compiled chunk runner for one config (re-used across runs and params)."""
+    """Compiled chunk runner for one config (re-used across runs and params).
+
+    :meth:`get` returns a cached runner for equal settings, so repeated
+    :func:`run` calls with an equal config compile nothing.
+    """
+
+    _cache: dict = {}
 
     def __init__(self, config: Config, chunk_steps: int = 100, record_every: int = 10,
                  observe: Callable | None = None):
@@ -173,8 +158,69 @@ class Runner:
             lambda p, s, n: rollout(self.step, p, s, n, chunk_steps, record_every,
                                     self.observe, checkpoint=False))
 
+    @classmethod
+    def get(cls, config: Config, chunk_steps: int = 100, record_every: int = 10,
+            observe: Callable | None = None) -> Runner:
+        """A cached runner for these settings (built on first use)."""
+        key = (config, chunk_steps, record_every, observe)
+        runner = cls._cache.get(key)
+        if runner is None:
+            if len(cls._cache) >= 32:
+                cls._cache.pop(next(iter(cls._cache)))
+            runner = cls._cache[key] = cls(config, chunk_steps, record_every, observe)
+        return runner
+
     def chunk(self, params, state, nbrs):
         return self._chunk(params, state, nbrs)
+
+
+#: Status bits that the host driver recovers from (regrow, repeat the chunk).
+REGROW_BITS = (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL | Status.PAIR_OVERFLOW
+               | Status.CONTACT_OVERFLOW)
+
+
+def grow_buffers(config: Config, status: Status, candidates: int, contacts: int
+                 ) -> Config:
+    """The config with larger pair buffers after an overflow (host).
+
+    ``candidates`` and ``contacts`` are the largest counts the overflowing chunk
+    measured (``StepInfo.candidates``, ``StepInfo.contacts``); each overflowing
+    buffer at least doubles.
+    """
+    changes = {}
+    if status & Status.PAIR_OVERFLOW:
+        changes["pair_capacity"] = max(2 * config.pairs, 2 * int(candidates))
+    if status & Status.CONTACT_OVERFLOW:
+        changes["contact_capacity"] = max(2 * config.contacts, 2 * int(contacts))
+    return config.replace(**changes) if changes else config
+
+
+@functools.lru_cache(maxsize=32)
+def _counts_fn(config: Config):
+    return jax.jit(make_counts(config))
+
+
+def sized(config: Config, params: Params, state: ParticleState, nbrs: nb.Neighbors,
+          headroom: float = 2.0) -> Config:
+    """The config with its pair buffers sized from what ``state`` needs (host).
+
+    Only buffers left at 0 (automatic) are sized: the candidate and touching-pair
+    counts of one step from ``state`` (measured with the always-sufficient default
+    buffers) times ``headroom``, at least 64 and 32. :func:`run` grows them on
+    overflow; a pure :func:`rollout` cannot, so its caller checks
+    ``totals.status`` (or keeps the defaults).
+    """
+    if config.pair_capacity and config.contact_capacity:
+        return config
+    candidates, contacts = (int(c) for c in _counts_fn(config)(params, state, nbrs))
+    n_all = max(config.capacity * (config.capacity - 1) // 2, 1)
+    changes = {}
+    if not config.pair_capacity:
+        changes["pair_capacity"] = min(max(64, int(headroom * candidates)),
+                                       n_all)
+    if not config.contact_capacity:
+        changes["contact_capacity"] = max(32, int(headroom * contacts))
+    return config.replace(**changes)
 
 
 _CUMULATIVE = ("collisions", "wall_collisions", "merges", "cohesive_impulse")
@@ -196,6 +242,7 @@ def run(
     checkpoint_every: int = 0,
     checkpoint_path=None,
     resume: bool = False,
+    size_buffers: bool = True,
 ) -> RunResult:
     """Host driver: run ``n_steps`` in chunks, recover from overflow, raise on errors.
 
@@ -216,6 +263,9 @@ def run(
       checkpoint_path: the checkpoint file (``.npz``).
       resume: continue from ``checkpoint_path`` when it exists. The result is
         bit-identical to the uninterrupted run with the same inputs.
+      size_buffers: size automatic pair buffers (``pair_capacity`` /
+        ``contact_capacity`` = 0) from the initial state (:func:`sized`); they grow
+        on overflow either way. Results do not depend on the buffer sizes.
 
     Raises:
       NeighborListOverflow: the list could not be grown enough.
@@ -231,12 +281,17 @@ def run(
         progress = print_progress()
     elif progress is False:
         progress = None
-    runner = runner or Runner(config, chunk_steps, record_every)
     if nbrs is None:
         alloc = _Allocation(state, {})
         nbrs = alloc.make(config)
     else:
         alloc = None  # a caller's list: resumable only through its own arrays
+    if runner is None:
+        if size_buffers:
+            config = sized(config, params, state, nbrs)
+        runner = Runner.get(config, chunk_steps, record_every)
+    else:
+        config = runner.config
     n_chunks = -(-n_steps // runner.chunk_steps)
     frames: list[dict] = []
     total = None
@@ -244,10 +299,12 @@ def run(
     k = 0
     if resume and checkpoint_path is not None and _exists(checkpoint_path):
         ck = _load_checkpoint(checkpoint_path, config, state)
-        if ck["pair_capacity"] != config.pair_capacity:
-            config = config.replace(pair_capacity=ck["pair_capacity"])
-            runner = Runner(config, runner.chunk_steps, runner.record_every,
-                            runner.observe)
+        saved = dict(pair_capacity=ck["pair_capacity"],
+                     contact_capacity=ck["contact_capacity"])
+        if config.replace(**saved) != config:
+            config = config.replace(**saved)
+            runner = Runner.get(config, runner.chunk_steps, runner.record_every,
+                                runner.observe)
         state, nbrs, total, k = ck["state"], ck["nbrs"], ck["total"], ck["chunk"]
         alloc, reallocs = ck["alloc"], ck["reallocations"]
         if ck["frames"]:
@@ -257,20 +314,21 @@ def run(
     while k < n_chunks:
         new_state, new_nbrs, tot, rec = runner.chunk(params, state, nbrs)
         status = Status(int(tot.status))
-        if status & (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL |
-                     Status.PAIR_OVERFLOW):
+        if status & REGROW_BITS:
             reallocs += 1
             if reallocs > max_reallocations:
                 raise NeighborListOverflow(
                     f"neighbour list still overflowing after {max_reallocations} "
                     f"reallocations at step {k * runner.chunk_steps} "
                     f"({describe_status(status)}); raise Config.pair_capacity, "
-                    "Config.cutoff or lower Config.dt")
-            if status & Status.PAIR_OVERFLOW:
-                new_cap = max(2 * config.pairs, int(tot.candidates) * 2)
-                config = config.replace(pair_capacity=new_cap)
-                runner = Runner(config, runner.chunk_steps, runner.record_every,
-                                runner.observe)
+                    "Config.contact_capacity, Config.cutoff or lower Config.dt")
+            grown = grow_buffers(config, status, tot.candidates, tot.contacts)
+            if grown != config:
+                config = grown
+                runner = Runner.get(config, runner.chunk_steps, runner.record_every,
+                                    runner.observe)
+            if not status & (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL):
+                continue  # repeat the chunk with the larger buffers
             need = None
             if status & Status.CUTOFF_TOO_SMALL:
                 # The chunk-start state can under-estimate the travel (a particle
@@ -390,6 +448,7 @@ def _save_checkpoint(path, config, state, nbrs, total, frames, chunk, alloc, rea
     for key, v in frames.items():
         arrays["frames/" + key] = np.asarray(v)
     meta = dict(chunk=chunk, reallocations=reallocs, pair_capacity=config.pair_capacity,
+                contact_capacity=config.contact_capacity,
                 alloc_kwargs=alloc.kwargs, n_nbrs_leaves=len(jax.tree.leaves(nbrs)))
     arrays["meta"] = np.asarray(json.dumps(meta))
     tmp = str(path) + ".tmp.npz"
@@ -410,7 +469,8 @@ def _load_checkpoint(path, config, state_like):
 
         state = st("state/")
         alloc = _Allocation(st("alloc_state/"), meta["alloc_kwargs"])
-        cfg = config.replace(pair_capacity=meta["pair_capacity"])
+        cfg = config.replace(pair_capacity=meta["pair_capacity"],
+                             contact_capacity=meta.get("contact_capacity", 0))
         fresh = alloc.make(cfg)
         leaves, treedef = jax.tree.flatten(fresh)
         saved = [z[f"nbrs/{i}"] for i in range(meta["n_nbrs_leaves"])]
@@ -425,7 +485,8 @@ def _load_checkpoint(path, config, state_like):
         frames = {k[len("frames/"):]: z[k] for k in z.files if k.startswith("frames/")}
     return dict(state=state, nbrs=nbrs, total=total, chunk=meta["chunk"], alloc=alloc,
                 reallocations=meta["reallocations"], frames=frames,
-                pair_capacity=meta["pair_capacity"])
+                pair_capacity=meta["pair_capacity"],
+                contact_capacity=meta.get("contact_capacity", 0))
 
 
 def _raise_state_error(status: Status, state: ParticleState, step: int):

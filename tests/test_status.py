@@ -100,3 +100,51 @@ def test_run_recovers_from_neighbour_overflow():
     with pytest.raises(jc.NeighborListOverflow, match="reallocations"):
         jc.simulate.run(CFG, P, st2, 20, nbrs=lst, chunk_steps=10, record_every=0,
                         max_reallocations=0)
+
+
+def _touching_row(cfg):
+    """8 spheres in a row, each touching the next (7 touching pairs), at rest."""
+    packed = np.array([[0.3 + 2 * R * k, 0.5] for k in range(8)])
+    return jc.init_state(cfg, P, packed, R)
+
+
+def test_contact_overflow_bit_and_recovery():
+    cfg = CFG.replace(contact_capacity=3)
+    st = _touching_row(cfg)
+    step = jax.jit(jc.make_step(cfg))
+    _, _, info = step(P, st, jc.allocate(cfg, st))
+    assert Status.CONTACT_OVERFLOW in Status(int(info.status))
+    assert int(info.contacts) == 7
+    # A buffer that holds the 7 touching pairs: no bit.
+    roomy = CFG.replace(contact_capacity=8)
+    _, _, info = jax.jit(jc.make_step(roomy))(P, st, jc.allocate(roomy, st))
+    assert Status.CONTACT_OVERFLOW not in Status(int(info.status))
+    # run() grows the buffer and repeats the chunk: the result equals a roomy run.
+    res = jc.simulate.run(cfg, P, st, 20, chunk_steps=10, record_every=0)
+    ref = jc.simulate.run(roomy, P, st, 20, chunk_steps=10, record_every=0)
+    assert res.reallocations >= 1
+    assert Status(int(res.totals.status)) == Status.OK
+    np.testing.assert_array_equal(np.asarray(res.state.position),
+                                  np.asarray(ref.state.position))
+    np.testing.assert_array_equal(np.asarray(res.state.velocity),
+                                  np.asarray(ref.state.velocity))
+
+
+def test_second_run_with_an_equal_config_compiles_nothing():
+    """simulate.run reuses its compiled chunks (and buffer sizing) across calls."""
+    st = jc.init_state(CFG, P, SPREAD, R, velocity=np.full((8, 2), 0.1))
+    jc.simulate.run(CFG, P, st, 20, chunk_steps=10, record_every=5)
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        res = jc.simulate.run(CFG, P.replace(restitution=P.restitution * 0.9), st, 20,
+                              chunk_steps=10, record_every=5)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert res.steps == 20
+    assert compiles == []

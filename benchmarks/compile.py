@@ -1,0 +1,94 @@
+"""Compile time of the default step and of its reverse-mode gradient through a rollout.
+
+Each figure is the wall time of ``jax.jit(f).lower(...).compile()`` (tracing, lowering
+and XLA compilation) in a fresh process with JAX's persistent compilation cache off,
+so nothing is loaded from disk. Median of ``--repeats`` processes.
+
+* ``step``: ``jax.jit(jc.make_step(config))`` for the default ``Config`` (2-D, 64
+  slots, gravity, air, cohesion and merges on, float32 unless ``--x64``);
+* ``grad_rollout``: ``jax.grad`` of the final height sum through
+  ``simulate.rollout`` of 100 steps (checkpointed), with respect to the restitution.
+
+Usage::
+
+  python benchmarks/compile.py --json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+CHILD = r"""
+import json, os, sys, time
+sys.path.insert(0, {root!r})
+import jax
+if {x64}:
+    jax.config.update("jax_enable_x64", True)
+jax.config.update("jax_enable_compilation_cache", False)
+import jax.numpy as jnp
+import numpy as np
+import jaxcoh as jc
+from jaxcoh import initial, simulate
+
+n = 64
+cfg = jc.Config(dim=2, box=(4.2e-4, 4.2e-4), dt=1e-5, capacity=n)
+p = jc.Params.tio2(2)
+rng = np.random.default_rng(0)
+r = np.full(n, 5e-6)
+pos = initial.place(r, cfg.box, rng, method="random")
+st = jc.init_state(cfg, p, pos, r, velocity=rng.normal(0, 0.05, (n, 2)))
+nbrs = jc.allocate(cfg, st)
+step = jc.make_step(cfg)
+what = {what!r}
+t0 = time.perf_counter()
+if what == "step":
+    jax.jit(step).lower(p, st, nbrs).compile()
+else:
+    def loss(e):
+        s, _, _, _ = simulate.rollout(step, p.replace(restitution=e), st, nbrs, 100)
+        return jnp.sum(s.position[:, 1])
+    jax.jit(jax.grad(loss)).lower(p.restitution).compile()
+print(json.dumps(dict(what=what, compile_s=time.perf_counter() - t0)))
+"""
+
+
+def measure(what: str, x64: bool) -> float:
+    code = CHILD.format(root=ROOT, x64=x64, what=what)
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=env, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])["compile_s"]
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json", action="store_true")
+    ap.add_argument("--x64", action="store_true")
+    ap.add_argument("--repeats", type=int, default=3)
+    args = ap.parse_args(argv)
+    t0 = time.perf_counter()
+    cases = []
+    for what in ("step", "grad_rollout"):
+        times = [measure(what, args.x64) for _ in range(args.repeats)]
+        cases.append(dict(what=what, compile_s=statistics.median(times), times=times))
+        if not args.json:
+            print(f"{what}: {cases[-1]['compile_s']:.2f} s (median of {args.repeats})")
+    out = dict(cases=cases, float=("float64" if args.x64 else "float32"),
+               loadavg=list(os.getloadavg()), wall_s=time.perf_counter() - t0)
+    if args.json:
+        print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,93 @@
+"""Broad phase: the pairs that can touch within a step, and the pairs that touch.
+
+One pass over jax-md's ordered half neighbour list keeps the pairs whose gap is within
+the two bodies' in-step reach (:func:`candidates`); the time-of-impact rounds work on
+that compacted list only. The resting-contact solvers work on a second, smaller
+compacted set: the candidates actually touching (:func:`touching`). Both buffers have
+a static size; a fuller set than the buffer is an overflow that the step reports as a
+status bit (never a silently dropped pair, because the host driver then regrows the
+buffer and repeats the chunk).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxcoh import contact
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Pairs:
+    """A compacted set of pairs: indices (i, j), a validity mask and the count.
+
+    ``count`` is the number of pairs that qualified, which exceeds ``i.size`` on
+    overflow (then only the first ``i.size`` are kept).
+    """
+
+    i: jax.Array
+    j: jax.Array
+    valid: jax.Array
+    count: jax.Array
+
+    @property
+    def size(self) -> int:
+        return self.i.shape[0]
+
+    @property
+    def overflow(self) -> jax.Array:
+        return self.count > self.size
+
+
+def compact(mask, ii, jj, size: int) -> Pairs:
+    """The pairs (ii, jj)[mask], first ``size`` of them, padded with (0, 0)."""
+    count = jnp.sum(mask, dtype=jnp.int32)
+    (sel,) = jnp.nonzero(mask, size=size, fill_value=0)
+    valid = jnp.arange(size) < count
+    return Pairs(i=ii[sel], j=jj[sel], valid=valid, count=count)
+
+
+def reach(path, b, dt):
+    """Distance each body can travel in the step (m): 2 |u| dt + |alpha| dt^2 / 2.
+
+    The factor 2 on the slope covers the change of path at an event within the step.
+    """
+    speed = contact.safe_norm(jax.lax.stop_gradient(path.slope(b)))
+    alpha = contact.safe_norm(jax.lax.stop_gradient(path.curvature(b)))
+    return 2.0 * speed * dt + 0.5 * alpha * dt * dt
+
+
+def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
+    """Pairs of the neighbour list ``idx`` (2, m) that can touch within the step.
+
+    A pair qualifies when its gap is at most the sum of the two bodies' ``travel``
+    (plus 1e-9 r: touching bodies always qualify). Padding entries of the list
+    (index = capacity) never qualify.
+    """
+    n = x.shape[0]
+    pad = jnp.full((1,), n, idx.dtype)  # never empty
+    ii = jnp.concatenate([idx[0], pad])
+    jj = jnp.concatenate([idx[1], pad])
+    listed = (ii < n) & (jj < n)
+    ii = jnp.where(listed, ii, 0)
+    jj = jnp.where(listed, jj, 0)
+    xs = jax.lax.stop_gradient(x)
+    gap = contact.safe_norm(xs[jj] - xs[ii]) - radius[ii] - radius[jj]
+    near = listed & alive[ii] & alive[jj] & (
+        gap <= travel[ii] + travel[jj] + 1e-9 * radius[ii])
+    return compact(near, ii.astype(jnp.int32), jj.astype(jnp.int32), size)
+
+
+def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
+    """Candidates whose gap is at most ``slack`` (per candidate, m), compacted.
+
+    The resting-contact solvers and the overlap projection run on this set.
+    """
+    xs = jax.lax.stop_gradient(x)
+    pi, pj = cand.i, cand.j
+    gap = contact.safe_norm(xs[pj] - xs[pi]) - radius[pi] - radius[pj]
+    ok = cand.valid & alive[pi] & alive[pj] & (gap <= slack)
+    return compact(ok, pi, pj, size)

@@ -1,0 +1,218 @@
+"""Collision rounds: find events, schedule them, respond, update the bodies.
+
+One round (:func:`collision_round`): every body's earliest wall event and every
+candidate pair's time of impact (:mod:`jaxcoh.toi`) on the in-step paths
+(:mod:`jaxcoh.flight`); the events earliest for both bodies are accepted
+(:mod:`jaxcoh.schedule`); their impulses (:mod:`jaxcoh.response`) are applied and the
+bodies fly on from the time of impact. A body reads its new values from the one event
+it is in (a gather per field); merge arithmetic runs only when a pair merges, and the
+pair response only when a pair event was accepted. :func:`run_rounds` repeats rounds
+and skips the rest once a round accepts nothing (nothing changed, so nothing new can
+be found).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxcoh import response, schedule, toi
+from jaxcoh.flight import Bodies, take
+
+INF = jnp.inf
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Tally:
+    """Counters of a step's events (scalars, and the per-slot cohesive impulse)."""
+
+    pair_collisions: jax.Array
+    wall_collisions: jax.Array
+    pair_resting: jax.Array
+    wall_resting: jax.Array
+    merges: jax.Array
+    merges_soft: jax.Array
+    wall_impulse: jax.Array
+    cohesive: jax.Array
+
+    @classmethod
+    def zeros(cls, n: int, dim: int, dtype) -> Tally:
+        i32 = jnp.zeros((), jnp.int32)
+        return cls(pair_collisions=i32, wall_collisions=i32, pair_resting=i32,
+                   wall_resting=i32, merges=i32, merges_soft=jnp.zeros((), dtype),
+                   wall_impulse=jnp.zeros((dim,), dtype), cohesive=jnp.zeros((n,), dtype))
+
+    def replace(self, **kw) -> Tally:
+        return dataclasses.replace(self, **kw)
+
+
+def _count(mask):
+    return jnp.sum(mask, dtype=jnp.int32)
+
+
+def _gather_update(owner, old, new_i, new_j):
+    """Per slot: the value from its accepted event (row ``owner`` of
+    concat(new_i, new_j)), or ``old`` when it has none."""
+    rows = jnp.concatenate([new_i, new_j])
+    has = owner >= 0
+    picked = rows[jnp.maximum(owner, 0)]
+    mask = has.reshape(has.shape + (1,) * (old.ndim - 1))
+    return jnp.where(mask, picked, old)
+
+
+def apply_pairs(config, law, params, path, b: Bodies, rows, cand, t_pair, acc_pair, owner,
+                t_abs, tally: Tally):
+    """Apply the accepted pair events; bodies fly on from their time of impact."""
+    pi, pj = cand.i, cand.j
+    ri, rj = take(rows, pi), take(rows, pj)
+    t0 = jnp.maximum(ri["tp"], rj["tp"])
+    t = jnp.where(acc_pair, t_pair, t0)
+    xi, vi = path.at(ri, t - ri["tp"])
+    xj, vj = path.at(rj, t - rj["tp"])
+    mi, mj = b.mass[pi], b.mass[pj]
+    rad_i, rad_j = b.radius[pi], b.radius[pj]
+    wi, wj = b.w[pi], b.w[pj]
+    out = response.pair(law, params, xi, vi, wi, mi, rad_i, ri["acc"], xj, vj, wj, mj,
+                        rad_j, rj["acc"], b.v_rest[pi] + b.v_rest[pj],
+                        net_load=config.friction_load == "net")
+    merge = acc_pair & out.stick & config.merge & law.merges
+    lam_i, lam_j = ri["lam"], rj["lam"]
+    new = dict(x=(xi, xj), v=(out.vi, out.vj), w=(out.wi, out.wj), acc=(out.ai, out.aj),
+               lam=(lam_i, lam_j), radius=(rad_i, rad_j), mass=(mi, mj), tp=(t, t))
+
+    def with_merges(new):
+        mg, lam_m, acc_m = response.merged(config, params, xi, vi, wi, mi, rad_i, xj, vj,
+                                           wj, mj, rad_j, t_abs + t)
+        mm = merge[:, None]
+
+        def sel(a, b_, mask):
+            return jnp.where(mask, a, b_)
+
+        new = dict(new)
+        new["x"] = (sel(mg.position, xi, mm), xj)
+        new["v"] = (sel(mg.velocity, out.vi, mm), sel(0.0, out.vj, mm))
+        new["w"] = (sel(mg.spin, out.wi, mm), sel(0.0, out.wj, mm))
+        new["acc"] = (sel(acc_m, out.ai, mm), sel(0.0, out.aj, mm))
+        new["lam"] = (sel(lam_m, lam_i, merge), sel(0.0, lam_j, merge))
+        new["radius"] = (sel(mg.radius, rad_i, merge), rad_j)
+        new["mass"] = (sel(mg.mass, mi, merge), mj)
+        return new
+
+    if config.merge and law.merges:
+        new = jax.lax.cond(jnp.any(merge), with_merges, lambda new: new, new)
+    upd = {k: _gather_update(owner, getattr(b, k), *v) for k, v in new.items()}
+    n_i, n_j = b.n_primary[pi], b.n_primary[pj]
+    n_prim = _gather_update(owner, b.n_primary, jnp.where(merge, n_i + n_j, n_i),
+                            jnp.where(merge, 0, n_j))
+    dead = _gather_update(owner, jnp.zeros_like(b.alive), jnp.zeros_like(merge), merge)
+    j_c = jnp.where(acc_pair, out.j_c, 0.0)
+    cohesive = tally.cohesive + _gather_update(owner, jnp.zeros_like(tally.cohesive),
+                                               j_c, j_c)
+    b = b.replace(alive=b.alive & ~dead, n_primary=n_prim, **upd)
+    tally = tally.replace(
+        pair_collisions=tally.pair_collisions + _count(acc_pair),
+        pair_resting=tally.pair_resting + _count(acc_pair & out.resting),
+        merges=tally.merges + _count(merge),
+        merges_soft=tally.merges_soft + jnp.sum(jnp.where(acc_pair, out.soft, 0.0)),
+        cohesive=cohesive,
+    )
+    return b, tally
+
+
+def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, accept,
+                tally: Tally):
+    """Apply the accepted wall events; bodies fly on from their time of impact."""
+    dim = b.x.shape[-1]
+    normal = response.wall_normal(which, dim, b.x.dtype)
+    t = jnp.where(accept, t_wall, b.tp)
+    pos, vel = path.at(rows, jnp.maximum(t - b.tp, 0.0))
+    j, new_v, new_w, new_acc, resting = response.wall(
+        wall_law, params, normal, vel, b.w, b.mass, b.radius, b.acc, b.v_rest)
+    j = jnp.where(accept[:, None], j, 0.0)
+    a = accept[:, None]
+    b = b.replace(x=jnp.where(a, pos, b.x), v=jnp.where(a, new_v, b.v),
+                  w=jnp.where(a, new_w, b.w), tp=jnp.where(accept, t, b.tp),
+                  acc=jnp.where(a, new_acc, b.acc))
+    tally = tally.replace(
+        wall_collisions=tally.wall_collisions + _count(accept),
+        wall_resting=tally.wall_resting + _count(accept & resting),
+        wall_impulse=tally.wall_impulse + jnp.sum(j, axis=0),
+    )
+    return b, tally
+
+
+def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
+                    tally: Tally, with_pairs: bool):
+    """One round; returns (bodies, tally, number of accepted events)."""
+    n = b.x.shape[0]
+    dt = config.dt
+    box = jnp.asarray(config.box, b.x.dtype)
+    rows = path.rows(b)
+    t_wall, which = toi.wall_toi(b.x, rows["u"], rows["alpha"], b.radius, b.tp, b.alive,
+                                 b.v_rest, box, dt)
+    if with_pairs:
+        pi, pj = cand.i, cand.j
+        t0, d0, d1, d2 = toi.relative_path(take(rows, pi), take(rows, pj))
+        reach = b.radius[pi] + b.radius[pj]
+        smax = dt - t0
+        s = toi.pair_toi(d0, d1, d2, reach, smax, b.v_rest[pi] + b.v_rest[pj], dt)
+        s_bridge = path.bridge(b, cand, d0, d1, d2, reach, smax, ub)
+        if s_bridge is not None:
+            separated = jnp.sum(d0 * d0, axis=-1) > reach * reach
+            s = jnp.where(separated & ~jnp.isfinite(s), s_bridge, s)
+        ok = cand.valid & b.alive[pi] & b.alive[pj]
+        t_pair = jnp.where(ok, t0 + s, INF)
+        acc_pair, pmin = schedule.accept(n, pi, pj, t_pair, t_wall)
+        owner = schedule.owners(n, pi, pj, acc_pair)
+        n_pair = _count(acc_pair)
+
+        def pairs_on(args):
+            b, tally = args
+            return apply_pairs(config, law, params, path, b, rows, cand, t_pair, acc_pair,
+                               owner, t_abs, tally)
+
+        b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
+    else:
+        pmin = jnp.full((n,), INF, b.x.dtype)
+        owner = jnp.full((n,), -1, jnp.int32)
+        n_pair = jnp.zeros((), jnp.int32)
+    acc_wall = schedule.accept_walls(t_wall, pmin, owner)
+    n_wall = _count(acc_wall)
+
+    def walls_on(args):
+        b, tally = args
+        return apply_walls(config, wall_law, params, path, b, rows, t_wall, which,
+                           acc_wall, tally)
+
+    b, tally = jax.lax.cond(n_wall > 0, walls_on, lambda args: args, (b, tally))
+    return b, tally, n_pair + n_wall
+
+
+def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
+               tally: Tally):
+    """``config.n_rounds`` pair-and-wall rounds, then ``config.wall_rounds`` wall-only
+    rounds; once a round accepts nothing, the remaining rounds of its kind are skipped
+    (a ``lax.cond``: under ``vmap`` both branches run, which is still correct)."""
+
+    def rounds(count, with_pairs, b, tally):
+        def body(_, carry):
+            b, tally, done = carry
+
+            def go(args):
+                b, tally = args
+                b, tally, events = collision_round(config, law, wall_law, params, path,
+                                                   b, cand, ub, t_abs, tally, with_pairs)
+                return b, tally, events == 0
+
+            return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
+
+        b, tally, _ = jax.lax.fori_loop(0, count, body, (b, tally, jnp.asarray(False)))
+        return b, tally
+
+    b, tally = rounds(config.n_rounds, True, b, tally)
+    if config.wall_rounds:
+        b, tally = rounds(config.wall_rounds, False, b, tally)
+    return b, tally

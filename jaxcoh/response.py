@@ -1,0 +1,139 @@
+"""Response: impulses at accepted events and the bodies they leave (docs/physics.md 3-6).
+
+Pure functions of the two bodies at impact (their positions, velocities and spins at
+the time of impact, so the normal is the one at contact, docs/physics.md 9):
+
+* :func:`pair` -- hard-sphere impulse with stick/slide friction
+  (:func:`jaxcoh.contact.impulse`) and the cohesion law's impulse and stick decision;
+  a resting contact (approach slower than the resting-speed scale) is plastic and the
+  pair shares the acceleration that presses it together;
+* :func:`merged` -- the agglomerate a sticking pair becomes (mass, momentum, centre of
+  mass and angular momentum conserved) with its fluid coefficients;
+* :func:`wall` -- the same at a wall (no cohesion unless ``Config.wall_cohesion``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from jaxcoh import agglomerate, cohesion, contact, fluid
+
+#: A wall is a body of this many times the particle's mass and radius (so
+#: m* = m and R* = r to round-off) when a cohesion law acts at walls.
+WALL_SCALE = 1e12
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class PairOutcome:
+    """What an event does to the two bodies of each pair (arrays over pairs)."""
+
+    vi: jax.Array
+    vj: jax.Array
+    wi: jax.Array
+    wj: jax.Array
+    ai: jax.Array
+    aj: jax.Array
+    j_c: jax.Array  # the law's cohesive impulse (observable), N s
+    stick: jax.Array  # the hard stick decision
+    soft: jax.Array  # the relaxed stick probability
+    resting: jax.Array
+
+
+def pair(law: cohesion.CohesionLaw, params, xi, vi, wi, mi, ri, ai, xj, vj, wj, mj, rj,
+         aj, v_rest, net_load: bool = False) -> PairOutcome:
+    """Collision of pairs at impact (docs/physics.md 3, 4).
+
+    Args:
+      law: the cohesion law. params: the parameters.
+      xi, vi, wi, mi, ri, ai: body i at impact (position, velocity, spin, mass,
+        radius, flight acceleration); likewise for j.
+      v_rest: the pair's resting-speed scale (sum of the two bodies').
+      net_load: Coulomb bound on the net instead of the compressive normal load.
+    """
+    d = xj - xi
+    dist = contact.safe_norm(d)
+    n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
+    g = vi - vj
+    v_n = jnp.maximum(_dot(n, g), 0.0)
+    resting = v_n <= v_rest
+    e = jnp.where(resting, 0.0, params.restitution)
+    m_eff = contact.reduced(mi, mj)
+    j_c = law.cohesive_impulse(params, mi, mj, ri, rj, v_n)
+    margin = law.stick_margin(params, mi, mj, ri, rj, v_n)
+    applied = law.applied_impulse(params, mi, mj, ri, rj, v_n, e, j_c)
+    g_c = g + ri[:, None] * contact.cross_wn(wi, n) + rj[:, None] * contact.cross_wn(
+        wj, n)
+    j = contact.impulse(n, g_c, v_n, m_eff, e, params.friction, applied, net_load)
+    nxj = contact.cross_nj(n, j)
+    # A resting contact: the pair carries the relative acceleration pressing it on.
+    ain, ajn = _dot(n, ai), _dot(n, aj)
+    shared = (mi * ain + mj * ajn) / (mi + mj)
+    carry = (resting & (ain > ajn))[:, None]
+    return PairOutcome(
+        vi=vi + j / mi[:, None],
+        vj=vj - j / mj[:, None],
+        wi=wi + (ri / contact.inertia(mi, ri))[:, None] * nxj,
+        wj=wj + (rj / contact.inertia(mj, rj))[:, None] * nxj,
+        ai=jnp.where(carry, ai + (shared - ain)[:, None] * n, ai),
+        aj=jnp.where(carry, aj + (shared - ajn)[:, None] * n, aj),
+        j_c=j_c, stick=law.sticks(margin), soft=cohesion.relaxed_stick(params, margin),
+        resting=resting,
+    )
+
+
+def merged(config, params, xi, vi, wi, mi, ri, xj, vj, wj, mj, rj, t):
+    """The agglomerates that pairs become, with their fluid coefficients at time t.
+
+    Returns (merged bodies, drag rate, flight acceleration) (docs/physics.md 6).
+    """
+    mg = agglomerate.merge_pair(config, params, xi, vi, wi, mi, ri, xj, vj, wj, mj, rj)
+    lam, acc = fluid.coefficients(config, params, mg.position, mg.velocity, mg.radius,
+                                  mg.mass, t)
+    return mg, lam, acc
+
+
+def wall_normal(which, dim: int, dtype):
+    """Outward unit normal of wall ``which`` (= 2 axis + side; side 1 is upper)."""
+    axis = which // 2
+    side = which % 2
+    return jax.nn.one_hot(axis, dim, dtype=dtype) * jnp.where(side == 1, 1.0,
+                                                               -1.0)[:, None]
+
+
+def wall(law: cohesion.CohesionLaw | None, params, normal, vel, w, mass, radius, acc,
+         v_rest):
+    """Impulse of bodies at walls, their new velocity, spin and acceleration.
+
+    With a cohesion ``law`` (``Config.wall_cohesion``) the wall is a sphere of
+    :data:`WALL_SCALE` times the body's mass and radius (m* = m, R* = r); a body
+    the law sticks loses its normal velocity (J_c caps at e m v_n) and rests there.
+    Returns (impulse on the body, new velocity, new spin, new acceleration, resting).
+    """
+    v_n = jnp.maximum(_dot(normal, vel), 0.0)
+    resting = v_n <= v_rest
+    e = jnp.where(resting, 0.0, params.restitution)
+    applied = jnp.zeros_like(v_n)
+    if law is not None:
+        mw, rw = mass * WALL_SCALE, radius * WALL_SCALE
+        j_c = law.cohesive_impulse(params, mass, mw, radius, rw, v_n)
+        applied = law.applied_impulse(params, mass, mw, radius, rw, v_n, e, j_c)
+        margin = law.stick_margin(params, mass, mw, radius, rw, v_n)
+        applied = jnp.where(law.sticks(margin), e * mass * v_n, applied)
+    g_c = vel + radius[:, None] * contact.cross_wn(w, normal)
+    j = contact.impulse(normal, g_c, v_n, mass, e, params.friction, applied)
+    new_v = vel + j / mass[:, None]
+    new_w = w + (radius / contact.inertia(mass, radius))[:, None] * contact.cross_nj(
+        normal, j)
+    # A resting contact carries the acceleration that presses the body on.
+    acc_n = _dot(normal, acc)
+    carry = (resting & (acc_n > 0))[:, None]
+    new_acc = jnp.where(carry, acc - acc_n[:, None] * normal, acc)
+    return j, new_v, new_w, new_acc, resting

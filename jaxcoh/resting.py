@@ -1,0 +1,291 @@
+"""Resting contacts, friction at rest and the overlap projection (docs/physics.md 7).
+
+These solvers run on the compacted set of pairs that actually touch
+(:func:`jaxcoh.broad.touching`), never on every candidate, and on the walls (per
+body). A stack or a pile is held by them:
+
+* :func:`support` -- at the step start, touching bodies that approach slower than
+  the resting-speed scale carry the part of their acceleration a - lam v that would
+  push them into each other or into a wall (contact forces);
+* :func:`project` -- at the step end, residual overlaps beyond
+  ``Config.overlap_tolerance`` are removed by a mass-weighted, momentum-free
+  projection; walls are immovable, so a centre is put at least r from every wall;
+* :func:`rest` -- slow approaches at the step end are stopped (plastic);
+* :func:`friction` -- Coulomb friction at the resting contacts, bounded by f times
+  the normal impulse they carried over the step.
+
+Each is a few Jacobi sweeps (``Config.projection_iterations``); a body held by a
+wall, or by a held body, counts as immovable for its other contacts, so a stack of k
+bodies settles in k sweeps. Sweeps stop early once nothing is left to do.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from jaxcoh import contact
+
+
+def _dot(a, b):
+    return jnp.sum(a * b, axis=-1)
+
+
+def _normals(x, pi, pj):
+    d = x[pj] - x[pi]
+    dist = contact.safe_norm(d)
+    return d / jnp.where(dist > 0, dist, 1.0)[:, None], dist
+
+
+def contacts(x, radius, alive, v_rest, pairs, tol, box, dt):
+    """Touching pairs (normal, mask) and touching walls (lower, upper masks).
+
+    Bodies touch when their gap is below the overlap tolerance or below the distance
+    a body at the resting speed scale covers in one step.
+    """
+    pi, pj = pairs.i, pairs.j
+    ok = pairs.valid & alive[pi] & alive[pj]
+    tol = jnp.maximum(tol, 1e-9)
+    r = radius[:, None]
+    n, dist = _normals(x, pi, pj)
+    reach = radius[pi] + radius[pj]
+    slack = jnp.maximum(2.0 * tol * reach, (v_rest[pi] + v_rest[pj]) * dt)
+    touch = ok & (dist - reach <= slack)
+    wall_slack = jnp.maximum(2.0 * tol * r, v_rest[:, None] * dt)
+    lo = alive[:, None] & (x - r <= wall_slack)
+    hi = alive[:, None] & (box - x - r <= wall_slack)
+    return n, touch, lo, hi
+
+
+def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
+    """Jacobi sweeps cancelling the approaching normal part of q at contacts.
+
+    q is a per-body rate (velocity, or acceleration a - lam v). Walls cancel the
+    component into them; a pair cancels n . (q_i - q_j) > 0 with equal and opposite
+    changes split by mass, scaled by the inverse number of active contacts of the
+    busier body. Returns (q, the change of q by the walls (n, dim), the normal
+    impulse-rate magnitude of each pair).
+    """
+    pi, pj = pairs.i, pairs.j
+    n_slots = q.shape[0]
+    mi, mj = mass[pi], mass[pj]
+
+    def walls(q):
+        dq = jnp.where((lo & (q < 0)) | (hi & (q > 0)), -q, 0.0)
+        return q + dq, dq
+
+    def sweep(carry):
+        q, wall_dq, pair_fn, held, _ = carry
+        q, dq = walls(q)
+        wall_dq = wall_dq + dq
+        press = _dot(n, q[pi] - q[pj])
+        act = touch & (press > 0)
+        hi_, hj_ = held[pi], held[pj]
+        wi = jnp.where(hi_, 0.0, jnp.where(hj_, 1.0, mj / (mi + mj)))
+        wj = jnp.where(hj_, 0.0, jnp.where(hi_, 1.0, mi / (mi + mj)))
+        both = jnp.concatenate([pi, pj])
+        act_f = act.astype(q.dtype)
+        cnt = jnp.zeros((n_slots,), q.dtype).at[both].add(jnp.concatenate([act_f,
+                                                                            act_f]))
+        scale = 1.0 / jnp.maximum(jnp.maximum(cnt[pi], cnt[pj]), 1.0)
+        amount = jnp.where(act, press * scale, 0.0)
+        amt = amount[:, None] * n
+        q = q.at[both].add(jnp.concatenate([-wi[:, None] * amt, wj[:, None] * amt]))
+        pair_fn = pair_fn + amount * jnp.where(hi_ & hj_, 0.0,
+                                               mi * wi + jnp.where(hi_, mj, 0.0))
+        held = held.at[both].max(jnp.concatenate([act & hj_, act & hi_]))
+        return q, wall_dq, pair_fn, held, jnp.any(act)
+
+    def body(_, carry):
+        return jax.lax.cond(carry[-1], sweep, lambda c: c, carry)
+
+    carry = (q, jnp.zeros_like(q), jnp.zeros_like(mi), jnp.any(lo | hi, axis=-1),
+             jnp.asarray(True))
+    q, wall_dq, pair_fn, _, _ = jax.lax.fori_loop(0, sweeps, body, carry)
+    q, dq = walls(q)
+    return q, wall_dq + dq, pair_fn
+
+
+def support(b, pairs, tol, box, dt, sweeps: int):
+    """Resting contacts at the step start carry the accelerations pressing them.
+
+    For touching bodies that approach slower than the resting speed scale, the part
+    of the instantaneous acceleration a - lam v that would push them into each other
+    (or into a wall) is cancelled by contact forces (:func:`cancel`). Without it a
+    stack sinks by g dt^2 / 2 per step and every resting contact costs a collision
+    round. Only bodies actually in contact carry each other (no slack: a body
+    resting a hair above the floor falls onto it instead of hovering).
+
+    Returns (acceleration, wall impulse rate (n, dim), pair impulse rate (k,)).
+    """
+    n, touch, lo, hi = contacts(b.x, b.radius, b.alive, 0.0 * b.v_rest, pairs, tol, box,
+                                dt)
+    v_n = _dot(n, b.v[pairs.i] - b.v[pairs.j])
+    touch = touch & (jnp.abs(v_n) <= b.v_rest[pairs.i] + b.v_rest[pairs.j])
+    slow = jnp.abs(b.v) <= b.v_rest[:, None]
+    lo, hi = lo & slow, hi & slow
+    drag = b.lam[:, None] * b.v
+
+    def solve(acc):
+        net, dq, fn = cancel(acc - drag, n, touch, lo, hi, b.mass, pairs, sweeps)
+        return net + drag, b.mass[:, None] * dq, fn
+
+    def skip(acc):
+        return acc, jnp.zeros_like(acc), jnp.zeros_like(b.mass[pairs.i])
+
+    any_touch = jnp.any(touch) | jnp.any(lo) | jnp.any(hi)
+    return jax.lax.cond(any_touch, solve, skip, b.acc)
+
+
+def rest(x, v, radius, mass, alive, v_rest, pairs, tol, box, dt, sweeps: int):
+    """Resting contacts at the step end: stop slow approaches (plastic).
+
+    Returns (v, wall impulse (n, dim), pair normal impulse (k,)).
+    """
+    n, touch, lo, hi = contacts(x, radius, alive, v_rest, pairs, tol, box, dt)
+    v_n = _dot(n, v[pairs.i] - v[pairs.j])
+    touch = touch & (v_n <= v_rest[pairs.i] + v_rest[pairs.j])
+    slow = jnp.abs(v) <= v_rest[:, None]
+    lo, hi = lo & slow, hi & slow
+
+    def solve(v):
+        v, dv, fn = cancel(v, n, touch, lo, hi, mass, pairs, sweeps)
+        return v, mass[:, None] * dv, fn
+
+    def skip(v):
+        return v, jnp.zeros_like(v), jnp.zeros_like(mass[pairs.i])
+
+    any_touch = jnp.any(touch) | jnp.any(lo) | jnp.any(hi)
+    return jax.lax.cond(any_touch, solve, skip, v)
+
+
+def _pair_on(pairs, alive, j_pair):
+    return pairs.valid & alive[pairs.i] & alive[pairs.j] & (j_pair > 0)
+
+
+def _pair_friction(f, x, v, w, radius, mass, pairs, on, count):
+    """Friction impulses (dv, dw) of the pairs ``on`` that carried a normal impulse
+    ``j_pair``; ``count`` is each body's number of contacts with friction."""
+    pi, pj = pairs.i, pairs.j
+    inv_i = radius / contact.inertia(mass, radius)
+    n, _ = _normals(x, pi, pj)
+    g = v[pi] - v[pj]
+    g_c = g + radius[pi][:, None] * contact.cross_wn(w[pi], n) + \
+        radius[pj][:, None] * contact.cross_wn(w[pj], n)
+    g_ct = g_c - _dot(g_c, n)[:, None] * n
+    m_eff = contact.reduced(mass[pi], mass[pj])
+    scale = 1.0 / jnp.maximum(jnp.maximum(count[pi], count[pj]), 1.0)
+    jt = contact.stick_or_slide(g_ct, m_eff, f * on[1]) * scale[:, None]
+    jt = jnp.where(on[0][:, None], jt, 0.0)
+    nxj = contact.cross_nj(n, jt)
+    both = jnp.concatenate([pi, pj])
+    dv = jnp.zeros_like(v).at[both].add(jnp.concatenate([jt / mass[pi][:, None],
+                                                         -jt / mass[pj][:, None]]))
+    dw = jnp.zeros_like(w).at[both].add(jnp.concatenate([inv_i[pi][:, None] * nxj,
+                                                         inv_i[pj][:, None] * nxj]))
+    return dv, dw
+
+
+def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
+    """Coulomb friction at resting contacts, bounded by f times their normal impulse.
+
+    ``j_wall`` (n, dim) is the normal impulse the walls gave over the step;
+    ``pair_sets`` is a sequence of (pairs, normal impulse per pair) (the step-start
+    and step-end touching sets). The tangential impulse stops the contact-point slip
+    when (2/7) m* |G_ct| <= f J_n, else slides with f J_n (docs/physics.md 3), Jacobi
+    over contacts (scaled by the inverse contact count of the busier body); the
+    pair sets are applied after the walls, one after the other (for one contact,
+    bounds applied in turn equal the single bound f (J_1 + J_2)). Returns (v, w,
+    impulse given by the walls).
+    """
+    f = params.friction
+    dim = x.shape[-1]
+    inv_i = radius / contact.inertia(mass, radius)
+    count = jnp.sum(j_wall != 0, axis=-1).astype(v.dtype)
+    ons = []
+    for pairs, j_pair in pair_sets:
+        on = _pair_on(pairs, alive, j_pair)
+        both = jnp.concatenate([pairs.i, pairs.j])
+        count = count.at[both].add(jnp.concatenate([on, on]).astype(v.dtype))
+        ons.append((on, j_pair))
+    scale_b = 1.0 / jnp.maximum(count, 1.0)
+    wall_j = jnp.zeros_like(v)
+    dv = jnp.zeros_like(v)
+    dw = jnp.zeros_like(w)
+    for k in range(dim):
+        jn = jnp.abs(j_wall[:, k])
+        normal = -jnp.sign(j_wall[:, k])[:, None] * jax.nn.one_hot(k, dim, dtype=v.dtype)
+        g_c = v + radius[:, None] * contact.cross_wn(w, normal)
+        g_ct = g_c - _dot(g_c, normal)[:, None] * normal
+        jt = contact.stick_or_slide(g_ct, mass, f * jn) * scale_b[:, None]
+        jt = jnp.where((jn > 0)[:, None], jt, 0.0)
+        dv = dv + jt / mass[:, None]
+        dw = dw + inv_i[:, None] * contact.cross_nj(normal, jt)
+        wall_j = wall_j + jt
+    for (pairs, _), on in zip(pair_sets, ons, strict=True):
+        dvp, dwp = _pair_friction(f, x, v, w, radius, mass, pairs, on, count)
+        dv, dw = dv + dvp, dw + dwp
+        v, w = v + dv, w + dw
+        dv, dw = jnp.zeros_like(v), jnp.zeros_like(w)
+    return v + dv, w + dw, jnp.sum(wall_j, axis=0)
+
+
+def overlaps(x, radius, alive, pairs, box):
+    """(number beyond tolerance is counted by the caller) relative overlaps of the
+    pairs (of r_i + r_j) and of the walls (of r)."""
+    pi, pj = pairs.i, pairs.j
+    ok = pairs.valid & alive[pi] & alive[pj]
+    _, dist = _normals(x, pi, pj)
+    reach = radius[pi] + radius[pj]
+    rel_pair = jnp.where(ok, reach - dist, 0.0) / reach
+    r = radius[:, None]
+    wall = jnp.maximum(jnp.maximum(r - x, x + r - box), 0.0)
+    rel_wall = jnp.where(alive[:, None], wall, 0.0) / r
+    return rel_pair, rel_wall
+
+
+def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
+    """Separate residual overlaps (mass-weighted: centre of mass unchanged).
+
+    Pairs overlapping by more than ``tol`` (r_i + r_j) are pushed apart along their
+    normal, split by mass; a centre closer than r (1 - tol) to a wall is put at
+    exactly r from it after each sweep, and once more at the end (walls are
+    immovable). Returns (x, number of overlaps beyond tol before the projection, the
+    largest relative overlap).
+    """
+    pi, pj = pairs.i, pairs.j
+    ok = pairs.valid & alive[pi] & alive[pj]
+    r = radius[:, None]
+    rel_pair, rel_wall = overlaps(x, radius, alive, pairs, box)
+    n_over = (jnp.sum(rel_pair > tol, dtype=jnp.int32)
+              + jnp.sum(rel_wall > tol, dtype=jnp.int32))
+    max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), jnp.max(rel_wall, initial=0.0))
+    wi = mass[pj] / (mass[pi] + mass[pj])
+    both = jnp.concatenate([pi, pj])
+
+    def clamp(x):
+        inside = jnp.clip(x, r, box - r)
+        fix = alive[:, None] & ((x < r * (1.0 - tol)) | (x > box - r * (1.0 - tol)))
+        return jnp.where(fix, inside, x)
+
+    def sweep(carry):
+        x, _ = carry
+        n, dist = _normals(x, pi, pj)
+        reach = radius[pi] + radius[pj]
+        over = jnp.where(ok, reach - dist, 0.0)
+        push = jnp.where(over > tol * reach, over, 0.0)
+        x = x.at[both].add(jnp.concatenate([-(push * wi)[:, None] * n,
+                                            (push * (1.0 - wi))[:, None] * n]))
+        return clamp(x), jnp.any(push > 0)
+
+    def body(_, carry):
+        return jax.lax.cond(carry[1], sweep, lambda c: c, carry)
+
+    def solve(x):
+        return jax.lax.fori_loop(0, sweeps, body, (x, jnp.asarray(True)))[0]
+
+    x = jax.lax.cond(n_over > 0, solve, lambda x: x, x)
+    # Walls are immovable: every centre ends at least r from every wall, exactly.
+    lo = jnp.minimum(r, 0.5 * box)
+    x = jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
+    return x, n_over, max_over
