@@ -1,4 +1,15 @@
-"""jaxcoh: a differentiable hard-sphere engine in JAX for cohesive powders."""
+"""jaxcoh: a differentiable hard-sphere engine in JAX for cohesive powders.
+
+The package imports lazily: ``import jaxcoh`` loads only the settings and the errors
+(no JAX). The names below are imported on first use, so that the commands that do not
+simulate (help, ``scenarios``, ``plot``, ``export``, bad input) answer at once and
+JAX and jax-md (about 10 s to import) load only where a run starts.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
 
 from jaxcoh.config import Config
 from jaxcoh.errors import (
@@ -8,10 +19,6 @@ from jaxcoh.errors import (
     SimulationError,
     Status,
 )
-from jaxcoh.neighbors import Neighbors, allocate
-from jaxcoh.params import Params
-from jaxcoh.state import ParticleState, init_state
-from jaxcoh.step import StepInfo, make_step
 
 __version__ = "0.1.0"
 
@@ -31,6 +38,46 @@ __all__ = [
     "make_step",
 ]
 
-# Product API (cases, runs on disk).
-from jaxcoh.io import load_run, save_run  # noqa: E402, F401
-from jaxcoh.scenarios import build, load_case  # noqa: E402, F401
+#: Public names imported on first use, and the module that defines each.
+_LAZY = {
+    "Neighbors": "jaxcoh.neighbors",
+    "allocate": "jaxcoh.neighbors",
+    "Params": "jaxcoh.params",
+    "ParticleState": "jaxcoh.state",
+    "init_state": "jaxcoh.state",
+    "StepInfo": "jaxcoh.step",
+    "make_step": "jaxcoh.step",
+    # Product API (cases, runs on disk).
+    "load_run": "jaxcoh.io",
+    "save_run": "jaxcoh.io",
+    "build": "jaxcoh.scenarios",
+    "load_case": "jaxcoh.scenarios",
+}
+
+_SUBMODULES = (
+    "agglomerate", "calibrate", "cli", "coagulation", "config", "contact", "ensemble",
+    "errors", "fluid", "initial", "io", "neighbors", "params", "plot", "scenarios",
+    "simulate", "state", "step",
+)
+
+if TYPE_CHECKING:  # pragma: no cover
+    from jaxcoh.io import load_run, save_run  # noqa: F401
+    from jaxcoh.neighbors import Neighbors, allocate
+    from jaxcoh.params import Params
+    from jaxcoh.scenarios import build, load_case  # noqa: F401
+    from jaxcoh.state import ParticleState, init_state
+    from jaxcoh.step import StepInfo, make_step
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    if name in _SUBMODULES:
+        return importlib.import_module(f"jaxcoh.{name}")
+    raise AttributeError(f"module 'jaxcoh' has no attribute {name!r}")
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY) | set(_SUBMODULES))

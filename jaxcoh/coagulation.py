@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from jaxcoh.params import BOLTZMANN
+from jaxcoh.presets import BOLTZMANN
 
 
 # --------------------------------------------------------------------------- kernels

@@ -13,6 +13,11 @@ arrays for :func:`jaxcoh.init_state`. Placement is fast for 1e5 particles:
 
 Both raise :class:`jaxcoh.ConfigError` naming the numbers when the particles do not
 fit, instead of returning an overlapping state.
+
+The checks of an initial condition live here too (:func:`validate_particles`, used by
+:func:`jaxcoh.init_state`), with the one definition of a sphere inside the box
+(:func:`outside_box`) that :func:`place` and :func:`jaxcoh.init_state` share: a
+placement from :func:`place` is always one that :func:`jaxcoh.init_state` accepts.
 """
 
 from __future__ import annotations
@@ -99,10 +104,13 @@ def place(
         i = int(np.argmax(~np.isfinite(r) | (r <= 0)))
         raise ConfigError(f"radius of particle {i} is {r[i]!r}; must be > 0 (m)")
     if method == "lattice":
-        return _lattice(r, lo, hi, rng, gap)
-    if method == "random":
-        return _rsa(r, lo, hi, rng, gap)
-    raise ConfigError(f"placement={method!r} is not one of ('lattice', 'random')")
+        pos = _lattice(r, lo, hi, rng, gap)
+    elif method == "random":
+        pos = _rsa(r, lo, hi, rng, gap)
+    else:
+        raise ConfigError(f"placement={method!r} is not one of ('lattice', 'random')")
+    _check_inside(pos, r, box)
+    return pos
 
 
 def _region(box, region):
@@ -213,11 +221,18 @@ def velocities(n: int, dim: int, mean=None, rms: float = 0.0,
 # --------------------------------------------------------------------------- from files
 def from_arrays(position, radius, velocity=None) -> dict:
     """Validate user arrays' shapes; returns ``dict(position, radius, velocity)``."""
-    pos = np.asarray(position, dtype=np.float64)
+    try:
+        pos = np.asarray(position, dtype=np.float64)
+        rad = np.asarray(radius, dtype=np.float64)
+        vel = None if velocity is None else np.asarray(velocity, dtype=np.float64)
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f"particle arrays must hold numbers: {err}") from None
     if pos.ndim != 2 or pos.shape[1] not in (2, 3):
         raise ConfigError(f"position has shape {pos.shape}; expected (n, 2) or (n, 3)")
-    rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (pos.shape[0],)).copy()
-    vel = None if velocity is None else np.asarray(velocity, dtype=np.float64)
+    if rad.ndim > 1 or (rad.ndim == 1 and rad.shape[0] not in (1, pos.shape[0])):
+        raise ConfigError(f"radius has shape {rad.shape}; expected ({pos.shape[0]},) "
+                          "or a single value")
+    rad = np.broadcast_to(rad, (pos.shape[0],)).copy()
     if vel is not None and vel.shape != pos.shape:
         raise ConfigError(f"velocity has shape {vel.shape}; expected {pos.shape}")
     return dict(position=pos, radius=rad, velocity=vel)
@@ -241,36 +256,248 @@ def from_file(path) -> dict:
     if path.suffix != ".npz":
         raise ConfigError(f"particle file {str(path)!r}: expected .npz, .csv or a run "
                           "directory")
-    with np.load(path) as z:
-        if "final/position" in z:  # a jaxcoh run
-            alive = z["final/alive"]
-            return from_arrays(z["final/position"][alive], z["final/radius"][alive],
-                               z["final/velocity"][alive])
-        missing = [k for k in ("position", "radius") if k not in z]
-        if missing:
-            raise ConfigError(f"particle file {str(path)!r} lacks arrays {missing}; it "
-                              f"has {sorted(z.files)}")
-        vel = z["velocity"] if "velocity" in z else None
-        return from_arrays(z["position"], z["radius"], vel)
+    import zipfile
+
+    try:
+        with np.load(path) as z:
+            if "final/position" in z:  # a jaxcoh run
+                alive = z["final/alive"]
+                return from_arrays(z["final/position"][alive],
+                                   z["final/radius"][alive], z["final/velocity"][alive])
+            missing = [k for k in ("position", "radius") if k not in z]
+            if missing:
+                raise ConfigError(f"particle file {str(path)!r} lacks arrays {missing}; "
+                                  f"it has {sorted(z.files)}")
+            vel = z["velocity"] if "velocity" in z else None
+            return from_arrays(z["position"], z["radius"], vel)
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        if isinstance(err, ConfigError):
+            raise
+        raise ConfigError(f"particle file {str(path)!r} is not a readable .npz: "
+                          f"{err}") from None
 
 
 def _from_csv(path: Path) -> dict:
-    with open(path) as fh:
-        header = [h.strip() for h in fh.readline().split(",")]
-    data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-    cols = {h: data[:, k] for k, h in enumerate(header)}
-    axes = ["x", "y", "z"] if "z" in cols else ["x", "y"]
+    src = str(path)
+    try:
+        lines = path.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise ConfigError(f"particle file {src!r} is not a text (CSV) file") from None
+    rows = [(k, line) for k, line in enumerate(lines, start=1) if line.strip()]
+    if not rows:
+        raise ConfigError(f"particle file {src!r} is empty; expected a header "
+                          "x,y[,z],radius[,vx,vy[,vz]] and one row per particle")
+    header = [h.strip() for h in rows[0][1].split(",")]
+    dup = sorted({h for h in header if header.count(h) > 1})
+    if dup:
+        raise ConfigError(f"{src!r}: column {dup[0]!r} appears twice in the header "
+                          f"{header}")
+    axes = ["x", "y", "z"] if "z" in header else ["x", "y"]
     need = axes + ["radius"]
-    missing = [c for c in need if c not in cols]
+    missing = [c for c in need if c not in header]
     if missing:
-        raise ConfigError(f"{str(path)!r}: missing columns {missing}; header is "
+        raise ConfigError(f"{src!r}: missing columns {missing}; header is "
                           f"{header}, expected x,y[,z],radius[,vx,vy[,vz]]")
+    if len(rows) < 2:
+        raise ConfigError(f"{src!r}: no particles after the header")
+    data = np.zeros((len(rows) - 1, len(header)))
+    for r, (lineno, line) in enumerate(rows[1:]):
+        cells = [c.strip() for c in line.split(",")]
+        if len(cells) != len(header):
+            raise ConfigError(f"{src!r} line {lineno}: {len(cells)} values {line!r}; "
+                              f"the header has {len(header)} columns {header}")
+        for k, c in enumerate(cells):
+            try:
+                v = float(c)
+            except ValueError:
+                raise ConfigError(f"{src!r} line {lineno}, column {header[k]!r}: "
+                                  f"{c!r} is not a number (SI units)") from None
+            if not math.isfinite(v):
+                raise ConfigError(f"{src!r} line {lineno}, column {header[k]!r}: "
+                                  f"{c!r} is not finite")
+            data[r, k] = v
+    cols = {h: data[:, k] for k, h in enumerate(header)}
     pos = np.stack([cols[a] for a in axes], axis=-1)
     vel = None
     vnames = ["v" + a for a in axes]
     if all(v in cols for v in vnames):
         vel = np.stack([cols[v] for v in vnames], axis=-1)
     return from_arrays(pos, cols["radius"], vel)
+
+
+# --------------------------------------------------------------------------- checks
+#: Relative tolerance of a contact at the start: a sphere may reach past a wall, and two
+#: spheres into each other, by this fraction of their radii (plus the rounding of the
+#: centres' coordinates, see :func:`contact_slack`), so that spheres placed exactly in
+#: contact (a sphere on the floor, a lattice at its densest) count as touching.
+CONTACT_TOLERANCE = 1e-9
+
+
+def contact_slack(radius, box) -> np.ndarray:
+    """How far (m) a sphere of ``radius`` may reach past a wall or into another sphere
+    and still count as touching: ``CONTACT_TOLERANCE`` of its radius plus the rounding
+    of a coordinate of the size of the box (16 float64 ulps of the largest extent)."""
+    scale = float(np.max(np.asarray(box, dtype=np.float64)))
+    return CONTACT_TOLERANCE * np.asarray(radius, dtype=np.float64) + (
+        16.0 * np.finfo(np.float64).eps * scale)
+
+
+def outside_box(position, radius, box) -> np.ndarray:
+    """Where a sphere leaves the box ``[0, box[k]]``: bool of shape (n, dim).
+
+    The one definition of "inside" that :func:`place` and :func:`jaxcoh.init_state`
+    share: sphere i is inside on axis k when ``r_i <= x_ik <= box_k - r_i`` within
+    :func:`contact_slack`. A sphere touching a wall is inside.
+    """
+    pos = np.asarray(position, dtype=np.float64)
+    r = np.asarray(radius, dtype=np.float64).reshape(-1, 1)
+    box = np.asarray(box, dtype=np.float64)
+    slack = contact_slack(r, box)
+    return (pos - r < -slack) | (pos + r > box[None, :] + slack)
+
+
+def _check_inside(pos, r, box):
+    out = outside_box(pos, r, box)
+    if out.any():
+        i, k = (int(v) for v in np.argwhere(out)[0])
+        raise ConfigError(
+            f"particle {i} at position {pos[i].tolist()} with radius {float(r[i])!r} "
+            f"lies outside the box [0, {float(box[k])!r}] on axis {k}")
+
+
+def validate_particles(config, pos, rad, vel, spin, mass) -> None:
+    """Host-side checks of an initial condition; raises :class:`ConfigError`.
+
+    Every value finite, radii and masses > 0, every sphere fits in the box and lies
+    inside it (:func:`outside_box`), no two overlap (beyond :func:`contact_slack`).
+    """
+    box = np.asarray(config.box, dtype=np.float64)
+    for name, a in (("position", pos), ("radius", rad), ("velocity", vel),
+                    ("spin", spin), ("mass", mass)):
+        bad = ~np.isfinite(a)
+        if bad.any():
+            i = int(np.argwhere(bad)[0][0])
+            raise ConfigError(
+                f"{name} of particle {i} is not finite: {np.asarray(a[i]).tolist()!r}")
+    if np.any(rad <= 0):
+        i = int(np.argmax(rad <= 0))
+        raise ConfigError(f"radius of particle {i} is {float(rad[i])!r}; must be > 0 (m)")
+    if np.any(mass <= 0):
+        i = int(np.argmax(mass <= 0))
+        raise ConfigError(f"mass of particle {i} is {float(mass[i])!r}; must be > 0 (kg)")
+    too_big = 2 * rad[:, None] > box[None, :]
+    if too_big.any():
+        i, k = (int(v) for v in np.argwhere(too_big)[0])
+        raise ConfigError(
+            f"particle {i} (radius {float(rad[i])!r} m) does not fit in the box: "
+            f"Config.box[{k}]={float(box[k])!r} m < its diameter"
+        )
+    _check_inside(pos, rad, box)
+    i, j, gap = _worst_overlap(pos, rad)
+    if i >= 0 and gap < -(contact_slack(rad[i], box) + contact_slack(rad[j], box)):
+        raise ConfigError(
+            f"particles {i} and {j} overlap at the start by {float(-gap)!r} m "
+            f"(centres {pos[i].tolist()} and {pos[j].tolist()}, radii {float(rad[i])!r}, "
+            f"{float(rad[j])!r}); place them at least r_i + r_j apart"
+        )
+
+
+def sphere_mass(radius, density):
+    """Mass of a solid sphere (kg)."""
+    return (4.0 / 3.0) * math.pi * density * radius**3
+
+
+def host_particles(config, density, position, radius, velocity=None, spin=None,
+                   mass=None, check: bool = True) -> dict:
+    """The float64 host arrays of an initial condition, checked (no JAX).
+
+    What :func:`jaxcoh.init_state` builds its state from; callable before JAX is
+    imported, so that bad input is reported at once.
+
+    Args:
+      config: static settings (dim, box, capacity).
+      density: particle density (kg/m^3) of the default masses.
+      position, radius, velocity, spin, mass: as :func:`jaxcoh.init_state`.
+      check: validate (:func:`validate_particles`).
+
+    Returns:
+      ``dict(position, radius, velocity, spin, mass)`` of the n given particles.
+
+    Raises:
+      ConfigError: naming the offending particle and value.
+    """
+    pos = np.asarray(position, dtype=np.float64)
+    if pos.ndim != 2 or pos.shape[1] != config.dim:
+        raise ConfigError(
+            f"position has shape {pos.shape}; expected (n, {config.dim}) for dim="
+            f"{config.dim}"
+        )
+    n = pos.shape[0]
+    if n > config.capacity:
+        raise ConfigError(
+            f"{n} particles exceed Config.capacity={config.capacity}; raise capacity"
+        )
+    rad = np.asarray(radius, dtype=np.float64)
+    if rad.ndim > 1 or (rad.ndim == 1 and rad.shape[0] not in (1, n)):
+        raise ConfigError(f"radius has shape {rad.shape}; expected ({n},) or a scalar")
+    rad = np.broadcast_to(rad, (n,)).copy()
+    vel = np.zeros((n, config.dim)) if velocity is None else np.asarray(velocity, float)
+    spn = np.zeros((n, config.spin_dim)) if spin is None else np.asarray(spin, float)
+    if vel.shape != (n, config.dim):
+        raise ConfigError(f"velocity has shape {vel.shape}; expected {(n, config.dim)}")
+    if spn.shape != (n, config.spin_dim):
+        raise ConfigError(f"spin has shape {spn.shape}; expected {(n, config.spin_dim)}")
+    rho = float(np.asarray(density))
+    if mass is None:
+        ms = sphere_mass(rad, rho)
+    else:
+        ms = np.asarray(mass, dtype=np.float64)
+        if ms.ndim > 1 or (ms.ndim == 1 and ms.shape[0] not in (1, n)):
+            raise ConfigError(f"mass has shape {ms.shape}; expected ({n},) or a scalar")
+        ms = np.broadcast_to(ms, (n,)).copy()
+    if check:
+        validate_particles(config, pos, rad, vel, spn, ms)
+    return dict(position=pos, radius=rad, velocity=vel, spin=spn, mass=ms)
+
+
+def _worst_overlap(pos, rad):
+    """(i, j, gap) of the pair with the smallest surface gap, via a grid (fast)."""
+    n = len(pos)
+    if n < 2:
+        return -1, -1, np.inf
+    if n <= 2000:
+        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+        gap = d - rad[:, None] - rad[None]
+        np.fill_diagonal(gap, np.inf)
+        k = int(np.argmin(gap))
+        i, j = divmod(k, n)
+        return i, j, float(gap[i, j])
+    # Cell grid: bucket centres by cells of size 2 r_max; compare neighbouring cells.
+    cell = 2 * rad.max()
+    keys = np.floor(pos / cell).astype(np.int64)
+    order = np.lexsort(keys.T[::-1])
+    best = (-1, -1, np.inf)
+    buckets: dict[tuple, list[int]] = {}
+    for idx in order:
+        buckets.setdefault(tuple(keys[idx]), []).append(int(idx))
+    dim = pos.shape[1]
+    offsets = np.array(np.meshgrid(*[[-1, 0, 1]] * dim)).reshape(dim, -1).T
+    for key, members in buckets.items():
+        a = np.asarray(members)
+        others = []
+        for off in offsets:
+            nb = buckets.get(tuple(np.asarray(key) + off))
+            if nb is not None:
+                others.extend(nb)
+        b = np.asarray(others)
+        d = np.linalg.norm(pos[a][:, None] - pos[b][None], axis=-1)
+        gap = d - rad[a][:, None] - rad[b][None]
+        gap[a[:, None] == b[None]] = np.inf
+        k = int(np.argmin(gap))
+        ii, jj = divmod(k, len(b))
+        if gap[ii, jj] < best[2]:
+            best = (int(a[ii]), int(b[jj]), float(gap[ii, jj]))
+    return best
 
 
 def _positive(name, value, unit):

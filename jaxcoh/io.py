@@ -11,22 +11,28 @@ A run is a directory with two files:
 :func:`load_run` rebuilds the config, parameters, final state and frames exactly.
 Exports: VTK PolyData (one ``.vtp`` per frame plus a ``.pvd`` series, for ParaView)
 and extended XYZ (one file, all frames, for OVITO).
+
+Reading a run, its summary and the exports need no JAX: the parameters and the final
+state of a :class:`RunData` become JAX arrays on first use.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import math
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from jaxcoh.config import Config
 from jaxcoh.errors import ConfigError
-from jaxcoh.params import Params
-from jaxcoh.state import ParticleState
+
+if TYPE_CHECKING:  # pragma: no cover
+    from jaxcoh.params import Params
+    from jaxcoh.state import ParticleState
 
 FORMAT_VERSION = 1
 
@@ -37,21 +43,39 @@ class RunData:
 
     Attributes:
       config: the :class:`Config` (with its flow rebuilt from the case, if any).
-      params: the :class:`Params`.
-      state: the final :class:`ParticleState`.
+      params: the :class:`jaxcoh.Params` (JAX arrays, built on first use).
+      state: the final :class:`jaxcoh.ParticleState` (JAX arrays, built on first use).
       frames: dict of recorded arrays (``time``, ``position``, ``velocity``,
         ``radius``, ``alive``, ``n_primary``, ``collisions``, ``wall_collisions``,
         ``merges``, ``cohesive_impulse``), first axis = frame.
       totals: dict of the accumulated counters (``pair_collisions``, ``merges``...).
       meta: the JSON metadata.
+      arrays: the NumPy arrays of the parameters (``params``) and of the final state
+        (``final``), as stored.
     """
 
     config: Config
-    params: Params
-    state: ParticleState
     frames: dict
     totals: dict
     meta: dict
+    arrays: dict = dataclasses.field(default_factory=dict, repr=False)
+
+    @functools.cached_property
+    def params(self) -> Params:
+        import jax.numpy as jnp
+
+        from jaxcoh.params import Params
+
+        return Params(**{k: jnp.asarray(v) for k, v in self.arrays["params"].items()})
+
+    @functools.cached_property
+    def state(self) -> ParticleState:
+        import jax.numpy as jnp
+
+        from jaxcoh.state import ParticleState
+
+        return ParticleState(**{k: jnp.asarray(v)
+                                for k, v in self.arrays["final"].items()})
 
     @property
     def initial(self) -> dict:
@@ -109,6 +133,9 @@ def save_run(directory, result, config: Config, params: Params, case=None,
     Returns:
       the path of ``run.npz``.
     """
+    from jaxcoh.params import Params
+    from jaxcoh.state import ParticleState
+
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     arrays: dict[str, np.ndarray] = {}
@@ -172,27 +199,42 @@ def _run_files(path) -> tuple[Path, Path]:
 
 
 def load_run(path) -> RunData:
-    """Read a run written by :func:`save_run` (a directory or its ``run.npz``)."""
-    import jax.numpy as jnp
+    """Read a run written by :func:`save_run` (a directory or its ``run.npz``).
+
+    Raises:
+      ConfigError: no run there, or its files are unreadable.
+    """
+    import zipfile
 
     npz, js = _run_files(path)
-    meta = json.loads(js.read_text())
-    with np.load(npz) as z:
-        files = z.files
-        frames = {k[7:]: z[k] for k in files if k.startswith("frames/")}
-        final = {k[6:]: z[k] for k in files if k.startswith("final/")}
-        par = {k[7:]: z[k] for k in files if k.startswith("params/")}
-        totals = {k[7:]: z[k] for k in files if k.startswith("totals/")}
+    try:
+        meta = json.loads(js.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ConfigError(f"run metadata {str(js)!r} is not valid JSON: {err}") from None
+    try:
+        with np.load(npz) as z:
+            files = z.files
+            frames = {k[7:]: z[k] for k in files if k.startswith("frames/")}
+            final = {k[6:]: z[k] for k in files if k.startswith("final/")}
+            par = {k[7:]: z[k] for k in files if k.startswith("params/")}
+            totals = {k[7:]: z[k] for k in files if k.startswith("totals/")}
+    except (ValueError, OSError, EOFError, zipfile.BadZipFile) as err:
+        raise ConfigError(f"run arrays {str(npz)!r} are unreadable: {err}") from None
+    missing = [f"frames/{k}" for k in ("time", "position", "velocity", "radius",
+                                         "alive", "n_primary") if k not in frames]
+    if not (isinstance(meta, dict) and isinstance(meta.get("config"), dict)):
+        missing.append("the config in run.json")
+    if missing:
+        raise ConfigError(f"{str(npz)!r} is not a jaxcoh run: it lacks "
+                          f"{', '.join(missing)}")
     flow = None
     if meta.get("case") is not None:
         from jaxcoh.scenarios import make_flow
 
         flow = make_flow(meta["case"]["flow"], meta["case"]["box"]["size"])
     config = config_from_dict(meta["config"], flow=flow)
-    params = Params(**{k: jnp.asarray(v) for k, v in par.items()})
-    state = ParticleState(**{k: jnp.asarray(v) for k, v in final.items()})
-    return RunData(config=config, params=params, state=state, frames=frames,
-                   totals=totals, meta=meta)
+    return RunData(config=config, frames=frames, totals=totals, meta=meta,
+                   arrays=dict(params=par, final=final))
 
 
 def frame_particles(frames: dict, k: int) -> dict:

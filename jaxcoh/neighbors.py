@@ -19,7 +19,6 @@ import functools
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax_md import partition, space
 
 from jaxcoh.config import Config
 from jaxcoh.state import ParticleState
@@ -36,7 +35,7 @@ class Neighbors:
       all_pairs: True when the cutoff spans the whole box (every pair is listed).
     """
 
-    nl: partition.NeighborList
+    nl: jax_md.partition.NeighborList  # noqa: F821 (jax-md is imported on use)
     cutoff: float
     skin: float
     all_pairs: bool
@@ -130,6 +129,8 @@ SMALL = 64
 def _neighbor_fn(box, cutoff, skin, mult, use_cells, dtype):
     """One jax-md neighbour function per setting, so that re-allocating a list of the
     same shape reuses its update function and does not recompile the step."""
+    from jax_md import partition, space  # 10 s to import: only where a run starts
+
     displacement, _ = space.free()
     return partition.neighbor_list(
         displacement,

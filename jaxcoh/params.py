@@ -13,8 +13,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcoh.errors import ConfigError
-
-BOLTZMANN = 1.380649e-23  # J/K
+from jaxcoh.presets import BOLTZMANN, SEED_VALUES, TIO2_AIR  # noqa: F401 (re-exported)
 
 
 @jax.tree_util.register_dataclass
@@ -164,24 +163,3 @@ class Params:
         nu = np.asarray(self.poisson_ratio)
         if np.any(nu <= -1) or np.any(nu >= 0.5):
             raise ConfigError(f"Params.poisson_ratio={nu.tolist()!r}: must be in (-1, 0.5)")
-
-
-#: Rutile TiO2 in air at 20 C (PHYSICS.md 4.3); gravity and air current set per dim.
-TIO2_AIR = dict(
-    restitution=0.9,
-    friction=0.3,
-    hamaker=1.5e-19,
-    contact_distance=0.4e-9,
-    youngs_modulus=230e9,
-    poisson_ratio=0.27,
-    particle_density=4230.0,
-    fluid_viscosity=1.81e-5,
-    fluid_density=1.2,
-    porosity=0.0,
-    temperature=293.15,
-    mean_free_path=0.068e-6,
-    stick_temperature=0.1,
-)
-
-#: The seed paper's values where they differ from TIO2_AIR.
-SEED_VALUES = dict(restitution=0.9, contact_distance=0.02e-9)

@@ -7,6 +7,9 @@ section or field, a wrong type or a value out of range raises
 anything is compiled. :func:`build` turns a validated case into the
 ``(config, params, state)`` of a simulation.
 
+Reading and checking a case (:func:`load_case`, :func:`prepare`) needs no JAX, so
+that bad input is reported at once; JAX is imported by :func:`build`.
+
 The built-in cases (``jaxcoh scenarios``) ship as package data in ``jaxcoh/cases``:
 the TiO2 demo and the seed paper's three validation hypotheses.
 """
@@ -26,7 +29,7 @@ import tomllib
 from jaxcoh import initial
 from jaxcoh.config import COHESION_LAWS, CRITERIA, DRAG_LAWS, FRICTION_LOADS, Config
 from jaxcoh.errors import ConfigError
-from jaxcoh.params import Params
+from jaxcoh.presets import preset_values
 
 
 @dataclasses.dataclass(frozen=True)
@@ -364,7 +367,14 @@ def load_case(path_or_name) -> Case:
     if not path.exists():
         raise ConfigError(f"case file {text_path!r} does not exist (built-in cases: "
                           f"{', '.join(builtin_names())})")
-    return parse_case(path.read_text(), source=str(path), base_dir=str(path.parent))
+    if path.is_dir():
+        raise ConfigError(f"case file {text_path!r} is a directory; give a .toml file "
+                          f"or a built-in case ({', '.join(builtin_names())})")
+    try:
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise ConfigError(f"case file {text_path!r} is not a text (TOML) file") from None
+    return parse_case(text, source=str(path), base_dir=str(path.parent))
 
 
 def parse_case(text: str, source: str = "case", base_dir: str = ".") -> Case:
@@ -408,13 +418,15 @@ _FLOWS: dict = {}
 
 
 def _build_flow(kind, shear_rate, amplitude, cells, box):
-    import jax.numpy as jnp
-
+    # JAX is imported inside the callables (when a step traces them), not here: a
+    # case with a flow is checked before JAX is loaded.
     dim = len(box)
     if kind == "shear":
         y0 = 0.5 * box[1]
 
         def shear(x, t):
+            import jax.numpy as jnp
+
             u = jnp.zeros_like(x)
             return u.at[0].set(shear_rate * (x[1] - y0))
 
@@ -423,6 +435,8 @@ def _build_flow(kind, shear_rate, amplitude, cells, box):
     ky = math.pi * cells / box[1]
 
     def cellular(x, t):
+        import jax.numpy as jnp
+
         ux = amplitude * jnp.sin(kx * x[0]) * jnp.cos(ky * x[1])
         uy = -amplitude * (kx / ky) * jnp.cos(kx * x[0]) * jnp.sin(ky * x[1])
         parts = [ux, uy] + [jnp.zeros_like(ux)] * (dim - 2)
@@ -450,8 +464,10 @@ def make_config(case: Case, n_particles: int | None = None) -> Config:
     )
 
 
-def make_params(case: Case) -> Params:
-    """The :class:`Params` of a case (preset plus the given fields)."""
+def make_params(case: Case):
+    """The :class:`jaxcoh.Params` of a case (preset plus the given fields)."""
+    from jaxcoh.params import Params
+
     d = case.data
     dim = d["case"]["dim"]
     values = {k: v for k, v in d["params"].items() if k != "preset" and v is not None}
@@ -507,20 +523,53 @@ def make_particles(case: Case) -> dict:
     return dict(position=pos, radius=r, velocity=vel)
 
 
-def build(case: Case):
+def prepare(case: Case) -> dict:
+    """Everything of :func:`build` that runs on the host, without JAX: the config and
+    the checked particles.
+
+    Every check of :func:`build` happens here (placement, sizes, the box, overlaps),
+    so that a bad case is reported before JAX is imported.
+
+    Returns:
+      ``dict(config=Config, particles=dict(position, radius, velocity, spin, mass))``
+      (float64 NumPy arrays of the given particles); pass it to :func:`build`.
+
+    Raises:
+      ConfigError: naming the offending field or particle.
+    """
+    parts = make_particles(case)
+    config = make_config(case, n_particles=len(parts["radius"]))
+    density = case.data["params"]["particle_density"]
+    if density is None:
+        density = preset_values(case.data["params"]["preset"])["particle_density"]
+    try:
+        host = initial.host_particles(config, density, parts["position"],
+                                      parts["radius"], velocity=parts["velocity"])
+    except ConfigError as err:
+        raise ConfigError(f"{case.source}: {err}") from None
+    return dict(config=config, particles=host)
+
+
+def build(case: Case, prepared: dict | None = None):
     """``(config, params, state)`` of a case, validated on the host.
+
+    Args:
+      case: a validated case.
+      prepared: what :func:`prepare` returned for this case (default: prepared here).
 
     Raises:
       ConfigError: naming the offending field or particle.
     """
     from jaxcoh.state import init_state
 
+    host = prepare(case) if prepared is None else prepared
     params = make_params(case)
-    parts = make_particles(case)
-    config = make_config(case, n_particles=len(parts["radius"]))
+    config, parts = host["config"], host["particles"]
     try:
         state = init_state(config, params, parts["position"], parts["radius"],
-                           velocity=parts["velocity"], seed=case.data["case"]["seed"])
+                           velocity=parts["velocity"], spin=parts["spin"],
+                           mass=parts["mass"], seed=case.data["case"]["seed"],
+                           check=False)  # prepare() checked these very arrays
     except ConfigError as err:
         raise ConfigError(f"{case.source}: {err}") from None
     return config, params, state

@@ -3,14 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from jaxcoh.config import Config
-from jaxcoh.errors import ConfigError
+from jaxcoh.initial import (  # noqa: F401 (re-exported: the host checks live there)
+    _worst_overlap,
+    host_particles,
+    outside_box,
+    sphere_mass,
+    validate_particles,
+)
 from jaxcoh.params import Params
 
 
@@ -50,11 +55,6 @@ class ParticleState:
         return dataclasses.replace(self, **changes)
 
 
-def sphere_mass(radius, density):
-    """Mass of a solid sphere (kg)."""
-    return (4.0 / 3.0) * math.pi * density * radius**3
-
-
 def init_state(
     config: Config,
     params: Params,
@@ -88,28 +88,11 @@ def init_state(
       ConfigError: naming the offending particle and value.
     """
     dtype = dtype or jnp.result_type(float)
-    pos = np.asarray(position, dtype=np.float64)
-    if pos.ndim != 2 or pos.shape[1] != config.dim:
-        raise ConfigError(
-            f"position has shape {pos.shape}; expected (n, {config.dim}) for dim="
-            f"{config.dim}"
-        )
+    host = host_particles(config, params.particle_density, position, radius,
+                          velocity=velocity, spin=spin, mass=mass, check=check)
+    pos, rad, ms = host["position"], host["radius"], host["mass"]
+    vel, spn = host["velocity"], host["spin"]
     n = pos.shape[0]
-    if n > config.capacity:
-        raise ConfigError(
-            f"{n} particles exceed Config.capacity={config.capacity}; raise capacity"
-        )
-    rad = np.broadcast_to(np.asarray(radius, dtype=np.float64), (n,)).copy()
-    vel = np.zeros((n, config.dim)) if velocity is None else np.asarray(velocity, float)
-    spn = np.zeros((n, config.spin_dim)) if spin is None else np.asarray(spin, float)
-    if vel.shape != (n, config.dim):
-        raise ConfigError(f"velocity has shape {vel.shape}; expected {(n, config.dim)}")
-    if spn.shape != (n, config.spin_dim):
-        raise ConfigError(f"spin has shape {spn.shape}; expected {(n, config.spin_dim)}")
-    rho = float(np.asarray(params.particle_density))
-    ms = sphere_mass(rad, rho) if mass is None else np.broadcast_to(mass, (n,)).copy()
-    if check:
-        validate_particles(config, pos, rad, vel, spn, ms)
 
     cap = config.capacity
 
@@ -135,84 +118,3 @@ def init_state(
         time=jnp.asarray(0.0, dtype),
         key=jax.random.key_data(jax.random.PRNGKey(seed)),
     )
-
-
-def validate_particles(config: Config, pos, rad, vel, spin, mass) -> None:
-    """Host-side checks of an initial condition; raises :class:`ConfigError`."""
-    box = np.asarray(config.box)
-    for name, a in (("position", pos), ("radius", rad), ("velocity", vel),
-                    ("spin", spin), ("mass", mass)):
-        bad = ~np.isfinite(a)
-        if bad.any():
-            i = int(np.argwhere(bad)[0][0])
-            raise ConfigError(
-                f"{name} of particle {i} is not finite: {np.asarray(a[i]).tolist()!r}")
-    if np.any(rad <= 0):
-        i = int(np.argmax(rad <= 0))
-        raise ConfigError(f"radius of particle {i} is {float(rad[i])!r}; must be > 0 (m)")
-    if np.any(mass <= 0):
-        i = int(np.argmax(mass <= 0))
-        raise ConfigError(f"mass of particle {i} is {float(mass[i])!r}; must be > 0 (kg)")
-    too_big = 2 * rad[:, None] > box[None, :]
-    if too_big.any():
-        i, k = (int(v) for v in np.argwhere(too_big)[0])
-        raise ConfigError(
-            f"particle {i} (radius {float(rad[i])!r} m) does not fit in the box: "
-            f"Config.box[{k}]={float(box[k])!r} m < its diameter"
-        )
-    lo = pos - rad[:, None]
-    hi = pos + rad[:, None]
-    out = (lo < 0) | (hi > box[None, :])
-    if out.any():
-        i, k = (int(v) for v in np.argwhere(out)[0])
-        raise ConfigError(
-            f"particle {i} at position {pos[i].tolist()} with radius {float(rad[i])!r} "
-            f"lies outside the box [0, {float(box[k])!r}] on axis {k}"
-        )
-    i, j, gap = _worst_overlap(pos, rad)
-    if i >= 0 and gap < -1e-9 * (rad[i] + rad[j]):
-        raise ConfigError(
-            f"particles {i} and {j} overlap at the start by {float(-gap)!r} m "
-            f"(centres {pos[i].tolist()} and {pos[j].tolist()}, radii {float(rad[i])!r}, "
-            f"{float(rad[j])!r}); place them at least r_i + r_j apart"
-        )
-
-
-def _worst_overlap(pos, rad):
-    """(i, j, gap) of the pair with the smallest surface gap, via a grid (fast)."""
-    n = len(pos)
-    if n < 2:
-        return -1, -1, np.inf
-    if n <= 2000:
-        d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
-        gap = d - rad[:, None] - rad[None]
-        np.fill_diagonal(gap, np.inf)
-        k = int(np.argmin(gap))
-        i, j = divmod(k, n)
-        return i, j, float(gap[i, j])
-    # Cell grid: bucket centres by cells of size 2 r_max; compare neighbouring cells.
-    cell = 2 * rad.max()
-    keys = np.floor(pos / cell).astype(np.int64)
-    order = np.lexsort(keys.T[::-1])
-    best = (-1, -1, np.inf)
-    buckets: dict[tuple, list[int]] = {}
-    for idx in order:
-        buckets.setdefault(tuple(keys[idx]), []).append(int(idx))
-    dim = pos.shape[1]
-    offsets = np.array(np.meshgrid(*[[-1, 0, 1]] * dim)).reshape(dim, -1).T
-    for key, members in buckets.items():
-        a = np.asarray(members)
-        others = []
-        for off in offsets:
-            nb = buckets.get(tuple(np.asarray(key) + off))
-            if nb is not None:
-                others.extend(nb)
-        b = np.asarray(others)
-        d = np.linalg.norm(pos[a][:, None] - pos[b][None], axis=-1)
-        gap = d - rad[a][:, None] - rad[b][None]
-        gap[a[:, None] == b[None]] = np.inf
-        k = int(np.argmin(gap))
-        ii, jj = divmod(k, len(b))
-        if gap[ii, jj] < best[2]:
-            best = (int(a[ii]), int(b[jj]), float(gap[ii, jj]))
-    return best
