@@ -4,6 +4,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 import jaxcoh as jc
 from jaxcoh import initial
@@ -113,3 +115,93 @@ def test_from_npz_and_csv(tmp_path):
     with pytest.raises(jc.ConfigError, match="lacks arrays"):
         np.savez(tmp_path / "bad.npz", pos=pos)
         initial.from_file(tmp_path / "bad.npz")
+
+
+# --------------------------------------------------------------------------- issue 16.3
+def test_lattice_sphere_on_the_wall_is_accepted():
+    """The issue's case: 40 spheres of 5 um in a 400 um 2-D box (lattice, seeds 0-4)
+    put a sphere on the wall (y = L - r up to rounding); init_state accepts it."""
+    r = initial.monodisperse(40, 10e-6)
+    config = jc.Config(dim=2, box=(400e-6, 400e-6), dt=1e-4, capacity=40)
+    params = jc.Params.tio2(2)
+    for seed in range(5):
+        pos = initial.place(r, config.box, rng=seed)
+        assert not initial.outside_box(pos, r, config.box).any()
+        state = jc.init_state(config, params, pos, r)
+        assert int(state.n_alive) == 40
+
+
+def test_one_definition_of_inside():
+    """A sphere touching a wall is inside for place's check and init_state alike; one
+    a millionth of its radius beyond the wall is outside for both."""
+    config = jc.Config(dim=2, box=(1e-3, 1e-3), dt=1e-4, capacity=1)
+    params = jc.Params.tio2(2)
+    r = np.array([1e-5])
+    touching = np.array([[0.5e-3, 1e-3 - 1e-5]])
+    assert not initial.outside_box(touching, r, config.box).any()
+    jc.init_state(config, params, touching, r)
+    beyond = touching + np.array([[0.0, 1e-11]])
+    assert initial.outside_box(beyond, r, config.box)[0, 1]
+    with pytest.raises(jc.ConfigError, match="outside the box"):
+        jc.init_state(config, params, beyond, r)
+    below = np.array([[1e-5 * (1 - 1e-6), 0.5e-3]])
+    assert initial.outside_box(below, r, config.box)[0, 0]
+    with pytest.raises(jc.ConfigError, match="on axis 0"):
+        jc.init_state(config, params, below, r)
+
+
+_PLACE_PARAMS = jc.Params.tio2(2), jc.Params.tio2(3)
+
+
+@settings(max_examples=150, deadline=None)
+@given(dim=st.sampled_from([2, 3]),
+       n=st.integers(1, 60),
+       diameter=st.floats(1e-7, 5e-2),
+       sigma_g=st.floats(1.0, 2.0),
+       box_scale=st.floats(2.0, 40.0),
+       aspect=st.lists(st.floats(0.3, 3.0), min_size=3, max_size=3),
+       method=st.sampled_from(["lattice", "random"]),
+       gap_frac=st.sampled_from([0.0, 0.0, 0.1]),
+       seed=st.integers(0, 2**31 - 1))
+def test_place_never_returns_what_init_state_refuses(dim, n, diameter, sigma_g,
+                                                     box_scale, aspect, method,
+                                                     gap_frac, seed):
+    """Property (issue 16.3): place either raises ConfigError (the particles do not
+    fit) or returns a placement that init_state accepts, over sizes, counts, boxes,
+    methods, gaps and seeds."""
+    r = initial.lognormal(n, diameter, sigma_g, rng=seed, d_max=2 * diameter)
+    box = tuple(float(box_scale * diameter * a * n ** (1 / dim)) for a in aspect[:dim])
+    try:
+        pos = initial.place(r, box, rng=seed, method=method, gap=gap_frac * diameter)
+    except jc.ConfigError as err:
+        assert "fit" in str(err) or "free spot" in str(err)
+        return
+    assert pos.shape == (n, dim) and np.all(np.isfinite(pos))
+    config = jc.Config(dim=dim, box=box, dt=1e-4, capacity=n)
+    state = jc.init_state(config, _PLACE_PARAMS[dim - 2], pos, r)
+    assert int(state.n_alive) == n
+    # no real overlap, no sphere beyond a wall by more than rounding
+    if n > 1:
+        assert min_gap(pos, r) >= -1e-9 * 2 * r.max() - 1e-15 * max(box)
+    assert np.all(pos - r[:, None] >= -1e-12 * max(box))
+    assert np.all(pos + r[:, None] <= np.asarray(box) + 1e-12 * max(box))
+
+
+def test_particle_csv_bad_cells_are_named(tmp_path):
+    p = tmp_path / "p.csv"
+    p.write_text("x,y,radius\n1e-4,1e-4,1e-5\n2e-4,abc,1e-5\n")
+    with pytest.raises(jc.ConfigError, match=r"line 3, column 'y': 'abc' is not a num"):
+        initial.from_file(p)
+    p.write_text("x,y,radius\n1e-4,1e-4\n")
+    with pytest.raises(jc.ConfigError, match=r"line 2: 2 values"):
+        initial.from_file(p)
+    p.write_text("x,y,radius\n1e-4,nan,1e-5\n")
+    with pytest.raises(jc.ConfigError, match=r"'nan' is not finite"):
+        initial.from_file(p)
+    p.write_text("x,y,radius\n")
+    with pytest.raises(jc.ConfigError, match="no particles"):
+        initial.from_file(p)
+    q = tmp_path / "p.npz"
+    q.write_bytes(b"not a zip file")
+    with pytest.raises(jc.ConfigError, match="not a readable .npz"):
+        initial.from_file(q)
