@@ -75,7 +75,13 @@ def __getattr__(name: str):
         globals()[name] = value
         return value
     if name in _SUBMODULES:
-        return importlib.import_module(f"jaxcoh.{name}")
+        try:
+            return importlib.import_module(f"jaxcoh.{name}")
+        except ModuleNotFoundError as err:
+            if err.name != f"jaxcoh.{name}":
+                raise
+            raise AttributeError(f"module 'jaxcoh' has no attribute {name!r} "
+                                 f"({err})") from err
     raise AttributeError(f"module 'jaxcoh' has no attribute {name!r}")
 
 

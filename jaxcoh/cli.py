@@ -10,9 +10,12 @@ Subcommands::
     jaxcoh calibrate CASE.toml DATA.csv --fit e,hamaker,contact_distance
 
 Bad input (a misspelt field, a value out of range, overlapping particles, a missing
-file...) prints one line ``jaxcoh: error: ...`` and exits with status 2, no
-traceback. The command runs in float64 (cohesion and TOI are well conditioned in
-float32 too; ``--float32`` switches).
+file, a bad cell of a data table, a bad argument...) prints one line
+``jaxcoh: error: ...`` and exits with status 2, no traceback. Every input is checked
+before JAX is imported, and jax-md only where a run starts, so that help,
+``scenarios``, ``plot``, ``export`` and every input error answer at once. The command
+runs in float64 (cohesion and TOI are well conditioned in float32 too; ``--float32``
+switches).
 """
 
 from __future__ import annotations
@@ -94,7 +97,6 @@ def main(argv=None) -> int:
         print(f"jaxcoh: error: {err}", file=sys.stderr)
         return EXIT_BAD_INPUT
     try:
-        _precision(args.float32)
         return _COMMANDS[args.command](args)
     except (JaxcohError, ConfigError, OSError) as err:
         print(f"jaxcoh: error: {_one_line(err)}", file=sys.stderr)
@@ -109,25 +111,50 @@ def _one_line(err) -> str:
 
 
 def _precision(float32: bool):
+    """Import JAX and set its precision: called where a run starts, after every
+    input has been checked."""
     import jax
 
     jax.config.update("jax_enable_x64", not float32)
 
 
+def _out_dir(value, flag: str = "--out"):
+    """Check an output directory argument (it may not exist yet)."""
+    if value is None:
+        return None
+    p = Path(value)
+    if p.exists() and not p.is_dir():
+        raise ConfigError(f"{flag}={str(value)!r} is an existing file; give a "
+                          "directory")
+    return value
+
+
+def _out_file(value, flag: str = "--out"):
+    """Check an output file argument (it may not exist yet)."""
+    if value is None:
+        return None
+    if Path(value).is_dir():
+        raise ConfigError(f"{flag}={str(value)!r} is a directory; give a file name")
+    return value
+
+
 # --------------------------------------------------------------------------- driver
 def run_case(case, out, progress: bool = True, plots: bool = True,
-             resume: bool = False, gif: bool = True) -> dict:
+             resume: bool = False, gif: bool = True, prepared: dict | None = None
+             ) -> dict:
     """Run a :class:`jaxcoh.scenarios.Case`, save it to ``out`` and write the summary
     (``summary.txt``, ``summary.json``) and, with ``plots``, the figures.
 
-    The first recorded frame is the initial state (t = 0). Returns the summary.
+    The first recorded frame is the initial state (t = 0). ``prepared`` is what
+    :func:`jaxcoh.scenarios.prepare` returned for the case (default: prepared here).
+    Returns the summary.
     """
     import jax
     import numpy as np
 
     from jaxcoh import io, scenarios, simulate
 
-    config, params, state = scenarios.build(case)
+    config, params, state = scenarios.build(case, prepared)
     t = case.data["time"]
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -163,10 +190,13 @@ def _cmd_demo(args) -> int:
     from jaxcoh import scenarios
 
     start = time.perf_counter()
+    _out_dir(args.out)
     case = scenarios.load_case("demo")
     if args.quick or os.environ.get("JAXCOH_DEMO_QUICK", "") not in ("", "0"):
         case = quick(case)
-    s = run_case(case, args.out, progress=not args.quiet)
+    prepared = scenarios.prepare(case)
+    _precision(args.float32)
+    s = run_case(case, args.out, progress=not args.quiet, prepared=prepared)
     wall = time.perf_counter() - start
     print(Path(args.out, "summary.txt").read_text().rstrip())
     print(f"demo finished in {wall:.1f} s; outputs in {args.out}/")
@@ -187,18 +217,24 @@ def _cmd_run(args) -> int:
     from jaxcoh import scenarios
 
     case = scenarios.load_case(args.case)
-    out = args.out or str(Path("runs") / case.name)
+    out = _out_dir(args.out) or str(Path("runs") / case.name)
+    _out_dir(out, "the output directory runs/<case name>")
+    prepared = scenarios.prepare(case)
+    _precision(args.float32)
     run_case(case, out, progress=not args.quiet, plots=not args.no_plots,
-             resume=args.resume)
+             resume=args.resume, prepared=prepared)
     print(Path(out, "summary.txt").read_text().rstrip())
     print(f"saved to {out}/")
     return 0
 
 
 def _cmd_plot(args) -> int:
-    from jaxcoh import io, plot
+    from jaxcoh import io
 
+    _out_dir(args.out)
     data = io.load_run(args.run)
+    from jaxcoh import plot  # matplotlib: after the run was found
+
     paths = plot.all_figures(data, args.out or args.run, gif=not args.no_gif)
     for p in paths:
         print(p)
@@ -209,7 +245,9 @@ def _cmd_export(args) -> int:
     from jaxcoh import io
 
     if args.every < 1:
-        raise ConfigError(f"--every={args.every}: must be >= 1")
+        raise ConfigError(f"--every={args.every}: must be an integer >= 1 (export "
+                          "every k-th frame)")
+    (_out_dir if args.vtk else _out_file)(args.out)
     data = io.load_run(args.run)
     if args.vtk:
         path = io.export_vtk(data, args.out or Path(args.run) / "vtk", every=args.every)
@@ -232,6 +270,16 @@ def _cmd_scenarios(args) -> int:
 
 
 def _cmd_calibrate(args) -> int:
+    from jaxcoh import scenarios, tables
+
+    # Every input first (case, table, names), then JAX and the fit.
+    fit = tables.check_fit_names(args.fit)
+    _out_dir(args.out)
+    case = scenarios.load_case(args.case)
+    prepared = scenarios.prepare(case)
+    tables.check_table(args.data, dim=prepared["config"].dim,
+                       n_particles=len(prepared["particles"]["radius"]))
+    _precision(args.float32)
     try:
         from jaxcoh import calibrate
     except ImportError as err:
@@ -243,9 +291,6 @@ def _cmd_calibrate(args) -> int:
     if fn is None:
         raise ConfigError("jaxcoh.calibrate has no calibrate_cli(case_path, data_path, "
                           "fit, out)")
-    fit = [name.strip() for name in args.fit.split(",") if name.strip()]
-    if not fit:
-        raise ConfigError(f"--fit={args.fit!r}: name at least one parameter")
     result = fn(args.case, args.data, fit, args.out)
     return int(result) if isinstance(result, int) else 0
 

@@ -8,9 +8,6 @@ import pytest
 import jaxcoh as jc
 from jaxcoh import cli
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:scatter inputs have incompatible types:FutureWarning")
-
 
 def run_main(capsys, *argv):
     status = cli.main(list(argv))
@@ -71,6 +68,18 @@ def test_scenarios_lists_builtin_cases(capsys):
     assert "collisions from:" in out
 
 
+TINY = ("[case]\nname = 'tiny'\n[box]\nsize = [1e-3, 1e-3]\n[particles]\nn = 2\n"
+        "diameter = 2e-5\n")
+TABLE = "# observable = rebound_wall\nimpact_speed [m/s],rebound_speed [m/s]\n0.1,0.08\n"
+
+
+def calibration_inputs(tmp_path, table=TABLE):
+    case = write_case(tmp_path, TINY)
+    data = tmp_path / "data.csv"
+    data.write_text(table)
+    return case, str(data)
+
+
 def test_calibrate_hook(capsys, tmp_path, monkeypatch):
     import types
 
@@ -81,16 +90,20 @@ def test_calibrate_hook(capsys, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "jaxcoh.calibrate", fake)
     # `from jaxcoh import calibrate` reads the package attribute once imported.
     monkeypatch.setattr(jc, "calibrate", fake, raising=False)
-    status, _, _ = run_main(capsys, "calibrate", "c.toml", "d.csv", "--fit",
-                            "e,hamaker,contact_distance", "--out", "o")
+    case, data = calibration_inputs(tmp_path)
+    out = str(tmp_path / "o")
+    status, _, _ = run_main(capsys, "calibrate", case, data, "--fit",
+                            "e,hamaker,contact_distance", "--out", out)
     assert status == 0
-    assert calls == [("c.toml", "d.csv", ["e", "hamaker", "contact_distance"], "o")]
+    assert calls == [(case, data, ["e", "hamaker", "contact_distance"], out)]
 
 
-def test_calibrate_missing_module_is_one_line(capsys, monkeypatch):
+def test_calibrate_missing_module_is_one_line(capsys, monkeypatch, tmp_path):
     monkeypatch.setitem(sys.modules, "jaxcoh.calibrate", None)  # import fails
     monkeypatch.delattr(jc, "calibrate", raising=False)
-    status, _, err = run_main(capsys, "calibrate", "c.toml", "d.csv")
+    case, data = calibration_inputs(tmp_path)
+    status, _, err = run_main(capsys, "calibrate", case, data, "--out",
+                              str(tmp_path / "o"))
     assert status == 2 and "calibrat" in err and len(err.strip().splitlines()) == 1
 
 
@@ -103,3 +116,223 @@ def test_subprocess_bad_input_has_no_traceback(tmp_path):
     assert proc.stderr.strip().splitlines() == [
         "jaxcoh: error: " + proc.stderr.split("jaxcoh: error: ")[1].strip()]
     assert "hamaker = -1.0" in proc.stderr
+
+
+# --------------------------------------------------------------------------- issue 16
+def one_error_line(err):
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("jaxcoh: error: "), err
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.mark.parametrize("text, words", [
+    # a 2-D case with three box extents (issue 16: it used to run and exit 0)
+    ("[case]\ndim = 2\n[box]\nsize = [1e-3, 1e-3, 1e-3]\n",
+     ["size = [0.001, 0.001, 0.001]", "3 components", "dim = 2 needs 2"]),
+    ("[case]\ndim = 3\n[box]\nsize = [1e-3, 1e-3]\n", ["2 components", "dim = 3"]),
+    ("[particles]\nvelocity_mean = [0.0, 0.0, 1.0]\n", ["velocity_mean", "3 comp"]),
+    ("[particles]\nregion_lo = [0.1]\n", ["region_lo", "1 components"]),
+    ("[params]\ngravity = [0.0, -9.81, 0.0]\n", ["gravity", "3 components"]),
+    ("[params]\nfluid_velocity = [1.0]\n", ["fluid_velocity", "1 components"]),
+    ("[particles]\nplacement = 'given'\npositions = [[5e-4, 5e-4, 5e-4]]\n"
+     "radii = [1e-5]\n", ["positions[0]", "3 components"]),
+    ("[particles]\nplacement = 'given'\npositions = [[5e-4, 5e-4]]\nradii = [-1e-5]\n",
+     ["radii[0] = -1e-05", "(0, inf)"]),
+    ("[particles]\nn = 10\ndiameter = 2e-3\n", ["do not fit", "lattice"]),
+    ("[case]\ndim = 4\n", ["dim = 4", "one of 2, 3"]),
+])
+def test_vectors_against_dim_and_host_checks(tmp_path, capsys, text, words):
+    status, _, err = run_main(capsys, "run", write_case(tmp_path, text), "--out",
+                              str(tmp_path / "o"), "--quiet")
+    line = one_error_line(err)
+    assert status == 2
+    for w in words:
+        assert w in line, (w, line)
+    assert not (tmp_path / "o" / "run.npz").exists()
+
+
+@pytest.mark.parametrize("table, words", [
+    (TABLE.replace("0.08", "abc"),
+     ["line 3", "column 'rebound_speed'", "'abc' is not a number"]),
+    (TABLE.replace("0.1,0.08", "1,abc"), ["'abc' is not a number"]),
+    (TABLE.replace("0.1,0.08", "0.1"), ["line 3", "1 values", "2 columns"]),
+    (TABLE.replace("0.1,0.08", "0.1,0.08,0.3"), ["3 values"]),
+    (TABLE.replace("0.08", "inf"), ["'inf' is not finite"]),
+    (TABLE.replace("0.1,", "-0.1,"), ["impact_speed", "'-0.1' must be > 0"]),
+    (TABLE.replace("rebound_wall", "bounce"), ["observable = 'bounce'", "rebound_wall"]),
+    (TABLE.replace("# observable = rebound_wall\n", ""), ["'# observable = ...'"]),
+    (TABLE.replace(" [m/s],rebound", ",rebound"), ["'impact_speed' has no unit"]),
+    (TABLE.replace("rebound_speed [m/s]", "rebound_speed [cm/s]"),
+     ["rebound_speed is in [cm/s]", "[m/s]"]),
+    (TABLE.replace("rebound_speed", "impact_speed"), ["'impact_speed' appears twice"]),
+    (TABLE.replace("\n0.1,0.08\n", "\n"), ["no data rows"]),
+    (TABLE.replace(",rebound_speed [m/s]", ",rebound_speed [m/s],sigma [m/s]").replace(
+        "0.08", "0.08,0.0"), ["column 'sigma'", "'0.0' must be > 0"]),
+    ("# radius = -1e-6\n" + TABLE, ["# radius = -1e-06", "> 0 (m)"]),
+    ("# starts = 2.5\n" + TABLE, ["# starts = 2.5", "an integer >= 1"]),
+    ("# axis = 2\n" + TABLE, ["# axis = 2.0", "[0, 1]", "dim = 2"]),
+    ("# particle = 5\n" + TABLE, ["# particle = 5.0", "2 particles"]),
+    ("", ["no header line"]),
+])
+def test_calibration_table_errors_are_one_line(tmp_path, capsys, table, words):
+    """Every cell and metadata value of a data table is checked before JAX runs."""
+    case, data = calibration_inputs(tmp_path, table)
+    status, _, err = run_main(capsys, "calibrate", case, data, "--out",
+                              str(tmp_path / "o"))
+    line = one_error_line(err)
+    assert status == 2
+    for w in words:
+        assert w in line, (w, line)
+
+
+@pytest.mark.parametrize("fit, words", [
+    ("e,colour", ["'colour' is not a parameter", "restitution"]),
+    ("e,restitution", ["names a parameter twice"]),
+    ("kappa,hamaker", ["either kappa"]),
+    (",", ["name at least one parameter"]),
+])
+def test_calibration_fit_names(tmp_path, capsys, fit, words):
+    case, data = calibration_inputs(tmp_path)
+    status, _, err = run_main(capsys, "calibrate", case, data, "--fit", fit)
+    line = one_error_line(err)
+    assert status == 2 and all(w in line for w in words), line
+
+
+def test_fit_name_tables_match_calibrate():
+    """The jax-free checks (jaxcoh.tables) know what jaxcoh.calibrate knows."""
+    import dataclasses
+
+    from jaxcoh import calibrate, tables
+
+    assert tables.OBSERVABLES == calibrate.OBSERVABLES
+    assert tables.FIT_ALIASES == calibrate.ALIASES
+    assert set(tables.PARAM_FIELDS) == {f.name for f in dataclasses.fields(jc.Params)}
+    meta, cols = calibrate.read_table(_write(TABLE))
+    meta2, cols2 = tables.check_table(_write(TABLE))
+    assert meta == meta2 and {k: list(v) for k, v in cols.items()} == cols2
+
+
+def _write(text):
+    import tempfile
+
+    f = tempfile.NamedTemporaryFile("w", suffix=".csv", delete=False)
+    f.write(text)
+    f.close()
+    return f.name
+
+
+def test_particle_file_with_a_bad_cell(tmp_path, capsys):
+    (tmp_path / "p.csv").write_text("x,y,radius\n1e-4,1e-4,1e-5\n1,abc,1e-5\n")
+    case = write_case(tmp_path, "[particles]\nplacement = 'file'\nfile = 'p.csv'\n")
+    status, _, err = run_main(capsys, "run", case, "--out", str(tmp_path / "o"))
+    line = one_error_line(err)
+    assert status == 2 and "line 3, column 'y': 'abc' is not a number" in line
+
+
+def test_argument_errors(tmp_path, capsys):
+    a_file = tmp_path / "f.txt"
+    a_file.write_text("x")
+    case = write_case(tmp_path, TINY)
+    for argv, words in [
+        (["run", case, "--out", str(a_file)], ["--out=", "is an existing file"]),
+        (["run", str(tmp_path)], ["is a directory"]),
+        (["plot", str(tmp_path), "--out", str(a_file)], ["is an existing file"]),
+        (["export", str(tmp_path), "--xyz", "--every", "0"], ["--every=0", ">= 1"]),
+        (["export", str(tmp_path), "--xyz", "--every", "two"], ["--every", "'two'"]),
+        (["export", str(tmp_path), "--xyz", "--out", str(tmp_path)],
+         ["is a directory"]),
+        (["export", str(tmp_path), "--vtk", "--out", str(a_file)],
+         ["is an existing file"]),
+        (["demo", "--out", str(a_file)], ["is an existing file"]),
+        (["calibrate", case, str(tmp_path / "none.csv")], ["does not exist"]),
+        (["calibrate", case, str(tmp_path)], ["is a directory"]),
+        (["run", case, "--bogus"], ["unrecognized arguments: --bogus"]),
+    ]:
+        status, _, err = run_main(capsys, *argv)
+        line = one_error_line(err)
+        assert status == 2 and all(w in line for w in words), (argv, line)
+
+
+def test_binary_case_file_and_broken_run(tmp_path, capsys):
+    p = tmp_path / "case.toml"
+    p.write_bytes(b"\xff\xfe\x00binary")
+    status, _, err = run_main(capsys, "run", str(p))
+    assert status == 2 and "not a text (TOML) file" in one_error_line(err)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "run.npz").write_bytes(b"junk")
+    (run / "run.json").write_text("{not json")
+    for argv in (["plot", str(run)], ["export", str(run), "--xyz"]):
+        status, _, err = run_main(capsys, *argv)
+        assert status == 2 and "not valid JSON" in one_error_line(err)
+    (run / "run.json").write_text("{}")
+    status, _, err = run_main(capsys, "export", str(run), "--vtk")
+    assert status == 2 and "unreadable" in one_error_line(err)
+
+
+_NO_JAX = r"""
+import sys
+from jaxcoh import cli
+codes = []
+for argv in ARGVS:
+    try:
+        codes.append(cli.main(argv))
+    except SystemExit as e:  # --help
+        codes.append(e.code)
+print("CODES", codes)
+print("LOADED", sorted(m for m in ("jax", "jax_md", "jaxlib") if m in sys.modules))
+"""
+
+
+def test_non_simulating_commands_do_not_import_jax(tmp_path, saved_run):
+    """help, scenarios, plot, export and every input error run without importing JAX
+    or jax-md (issue 16.1; a check of sys.modules, not a timing)."""
+    bad = write_case(tmp_path, "[params]\nrestitutoin = 0.9\n")
+    box3 = tmp_path / "box3.toml"
+    box3.write_text("[case]\ndim = 2\n[box]\nsize = [1e-3, 1e-3, 1e-3]\n")
+    good = tmp_path / "good.toml"
+    good.write_text(TINY)
+    table = tmp_path / "bad.csv"
+    table.write_text(TABLE.replace("0.08", "abc"))
+    argvs = [["--help"], ["scenarios"], ["run", bad], ["run", str(box3)],
+             ["calibrate", str(good), str(table)], ["plot", str(tmp_path / "none")],
+             ["export", saved_run, "--xyz", "--out", str(tmp_path / "r.xyz")],
+             ["export", saved_run, "--vtk", "--out", str(tmp_path / "vtk")],
+             ["plot", saved_run, "--no-gif", "--out", str(tmp_path / "fig")]]
+    proc = subprocess.run([sys.executable, "-c", _NO_JAX.replace("ARGVS", repr(argvs))],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout.splitlines()
+    assert [ln for ln in out if ln.startswith("CODES")] == [
+        "CODES [0, 0, 2, 2, 2, 2, 0, 0, 0]"], proc.stdout + proc.stderr
+    assert [ln for ln in out if ln.startswith("LOADED")] == ["LOADED []"]
+    assert (tmp_path / "r.xyz").exists() and (tmp_path / "vtk" / "run.pvd").exists()
+    assert (tmp_path / "fig" / "trajectories.png").exists()
+
+
+@pytest.fixture(scope="module")
+def saved_run(tmp_path_factory):
+    """A saved run of 3 particles written without simulating (2 frames)."""
+    import types
+
+    import numpy as np
+
+    from jaxcoh import io
+
+    config = jc.Config(dim=2, box=(1e-3, 1e-3), dt=1e-4, capacity=4)
+    params = jc.Params.tio2(2)
+    pos = np.array([[2e-4, 2e-4], [5e-4, 5e-4], [8e-4, 3e-4]])
+    state = jc.init_state(config, params, pos, 1e-5)
+    s = {k: np.asarray(getattr(state, k)) for k in ("position", "velocity", "radius",
+                                                     "alive", "n_primary")}
+    frames = {k: np.stack([v, v]) for k, v in s.items()}
+    frames["time"] = np.array([0.0, 1e-4])
+    for k in ("collisions", "wall_collisions", "merges"):
+        frames[k] = np.zeros(2, np.int32)
+    frames["cohesive_impulse"] = np.zeros(2)
+    result = types.SimpleNamespace(frames=frames, state=state, totals=None, steps=1,
+                                   wall_time=0.0, reallocations=0)
+    out = tmp_path_factory.mktemp("saved") / "run"
+    io.save_run(out, result, config, params)
+    return str(out)
