@@ -8,7 +8,7 @@ asked), gravity (``fix gravity``, -z) and optional Stokes drag in still air
 (``fix viscous`` with gamma = 3 pi mu D).
 
 Adhesion. jaxcoh's cohesion is set by the Hamaker constant A and the contact distance
-D_c (PHYSICS.md 4.2).  The matching JKR input is the thermodynamic work of adhesion of
+D_c (docs/physics.md 4.2).  The matching JKR input is the thermodynamic work of adhesion of
 two flat surfaces at contact separation D_c (Israelachvili)::
 
     w = A / (12 pi D_c^2)  = 0.02487 J/m^2   (A = 1.5e-19 J, D_c = 0.4 nm)
@@ -73,7 +73,7 @@ def sphere_mass(d=DIAMETER, rho=DENSITY):
 
 
 def hertz_contact_time(v, d=DIAMETER, rho=DENSITY, e_star=E_STAR, wall=False):
-    """Hertz contact time t_c = 2.868 (m*^2/(R* E*^2 v))^(1/5) (PHYSICS.md 4.2).
+    """Hertz contact time t_c = 2.868 (m*^2/(R* E*^2 v))^(1/5) (docs/physics.md 4.2).
 
     Pair of identical spheres by default; ``wall=True``: sphere on a rigid wall
     (m* = m, R* = r, E* = E/(1-nu^2)).
@@ -87,7 +87,7 @@ def hertz_contact_time(v, d=DIAMETER, rho=DENSITY, e_star=E_STAR, wall=False):
 
 
 def kh_restitution(v, e=0.9, d=DIAMETER, rho=DENSITY):
-    """jaxcoh / K&H hard-sphere rebound ratio e - J_c/(m* v) (PHYSICS.md 4.1-4.2).
+    """jaxcoh / K&H hard-sphere rebound ratio e - J_c/(m* v) (docs/physics.md 4.1-4.2).
 
     Returns the rebound ratio, or 0 where J_c >= e m* v (agglomerate).
     """

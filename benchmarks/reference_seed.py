@@ -10,7 +10,7 @@ array arithmetic.
 Per time step (seed Sec. 3; equation numbers S1..S13 are the seed's):
 
 1. **Free flight, BBO equation (S1), explicit central difference.**  Gravity,
-   buoyancy and Stokes drag with f(Re) = 1 (PHYSICS.md Sec. 2.1)::
+   buoyancy and Stokes drag with f(Re) = 1 (docs/physics.md 2.1)::
 
        dv/dt = (1 - rho_f/rho_p) g + (u - v)/tau_p,   tau_p = rho_p D^2 / (18 mu)
 
@@ -19,22 +19,22 @@ Per time step (seed Sec. 3; equation numbers S1..S13 are the seed's):
        v^{k+1/2} = v^{k-1/2} + dt a(v^{k-1/2}),   x^{k+1} = x^k + dt v^{k+1/2}
 
    The drag is evaluated at the lagged velocity, so the scheme is explicit and, as
-   PHYSICS.md Sec. 2.2 warns, unstable for dt > 2 tau_p.  This is deliberate: it is
+   docs/physics.md 2.2 warns, unstable for dt > 2 tau_p.  This is deliberate: it is
    the paper's integrator.
 2. **Walls** (seed Sec. 2.2): a centre closer to a wall than its radius is clamped
    back to ``wall + r`` and, if it moves into the wall, receives the hard-sphere wall
-   impulse (PHYSICS.md Sec. 3, limit m2 -> inf) with restitution and Coulomb
+   impulse (docs/physics.md 3, limit m2 -> inf) with restitution and Coulomb
    friction; no cohesion at walls.
 3. **Particle pairs** (seed Sec. 2.2-2.4): for i in index order, for j > i: overlap
    test ``|x_j - x_i| < r_i + r_j`` at the end of the step.  An overlapping pair that
    is approaching (v_n > 0) collides: the Kosinski-Hoffmann cohesive impulse J_c
-   (consistent form, PHYSICS.md Sec. 4.2) is computed; if ``J_c >= e m* v_n`` (K&H
+   (consistent form, docs/physics.md 4.2) is computed; if ``J_c >= e m* v_n`` (K&H
    criterion, Sec. 4.1) the pair merges into one agglomerate (Sec. 6), otherwise the
    hard-sphere impulse with restitution, friction (sticking or sliding, spin
    included, Sec. 3 / 4.1) and cohesion is applied.  Velocities are updated at once,
    so later pairs in the same step see them.
 
-Conventions are those of PHYSICS.md Sec. 1: n points from particle 1 (= i) to
+Conventions are those of docs/physics.md 1: n points from particle 1 (= i) to
 particle 2 (= j), G = v1 - v2, v_n = n.G > 0 on approach, J is the impulse on
 particle 1.  In 2-D the particles are still spheres (mass (4/3) pi rho r^3,
 I = (2/5) m r^2) moving in a plane, and the spin is a scalar (the z component).
@@ -50,7 +50,7 @@ Choices the paper leaves open (documented, not hidden):
   separately (``n_wall_collisions``).
 * With ``hamaker = 0`` there is no cohesion and never a merge (the criterion is
   ``J_c > 0 and J_c >= e m* v_n``).
-* J_c uses v_n clamped to >= ``V_MIN`` (1e-9 m/s), see PHYSICS.md Sec. 4.2.
+* J_c uses v_n clamped to >= ``V_MIN`` (1e-9 m/s), see docs/physics.md 4.2.
 
 Run ``python benchmarks/reference_seed.py --demo`` for a tiny demo, and
 ``python benchmarks/reference_seed.py --json [--quick]`` for the cost-per-step benchmark
@@ -65,8 +65,8 @@ import time
 
 import numpy as np
 
-#: Hertz contact-time constant, t_c = HERTZ_TC (m*^2 / (R* E*^2 v))^(1/5), PHYSICS.md
-#: 4.2: 2 int_0^1 dx / sqrt(1 - x^(5/2)) (15/16)^(2/5) = 2.868266.  PHYSICS.md rounds
+#: Hertz contact-time constant, t_c = HERTZ_TC (m*^2 / (R* E*^2 v))^(1/5), docs/physics.md
+#: 4.2: 2 int_0^1 dx / sqrt(1 - x^(5/2)) (15/16)^(2/5) = 2.868266.  docs/physics.md rounds
 #: it to 2.868; its worked example 10.10 (J_c = 1.41284e-16 N s) uses the full value.
 HERTZ_TC = 2.868266
 #: Floor on the approach speed inside J_c (J_c ~ v_n^(-1/5) diverges at 0).
@@ -112,7 +112,7 @@ def _sphere_mass(radius, density):
 
 
 def cohesive_impulse(v_n, m_eff, r_eff, e_eff, hamaker, contact_distance):
-    """Kosinski-Hoffmann cohesive impulse, consistent form (PHYSICS.md Sec. 4.2).
+    """Kosinski-Hoffmann cohesive impulse, consistent form (docs/physics.md 4.2).
 
     J_c = F_vdW t_c with F_vdW = A R*/(6 D_c^2) and
     t_c = 2.868 (m*^2/(R* E*^2 v_n))^(1/5); written with separate fractional powers so
@@ -138,7 +138,7 @@ def cohesive_impulse(v_n, m_eff, r_eff, e_eff, hamaker, contact_distance):
 
 
 def _friction_impulse(g_c, n, v_n, m_eff, load, f, e):
-    """Tangential impulse on particle 1 (sticking or sliding), PHYSICS.md Sec. 3 / 4.1.
+    """Tangential impulse on particle 1 (sticking or sliding), docs/physics.md 3 / 4.1.
 
     ``load`` is the Coulomb load P = (1+e) m* v_n + J_c.
     """
@@ -154,7 +154,7 @@ def _friction_impulse(g_c, n, v_n, m_eff, load, f, e):
 
 
 def wall_collision(v, w, r, m, n, e, f):
-    """Hard-sphere impulse of a sphere on a wall (PHYSICS.md Sec. 3, m2 -> inf).
+    """Hard-sphere impulse of a sphere on a wall (docs/physics.md 3, m2 -> inf).
 
     Args:
       v: velocity (d,), w: spin ((3,) or scalar in 2-D), r: radius, m: mass,
@@ -173,7 +173,7 @@ def wall_collision(v, w, r, m, n, e, f):
 
 
 def pair_collision(v1, v2, w1, w2, r1, r2, m1, m2, n, e, f, j_c):
-    """Hard-sphere impulse with restitution, friction and cohesion (PHYSICS.md 3, 4.1).
+    """Hard-sphere impulse with restitution, friction and cohesion (docs/physics.md 3, 4.1).
 
     J = (J_c - (1+e) m* v_n) n + J_t, J on particle 1, -J on particle 2; the Coulomb
     bound uses the load P = (1+e) m* v_n + J_c (the seed's S4-S7 convention).
@@ -201,7 +201,7 @@ def pair_collision(v1, v2, w1, w2, r1, r2, m1, m2, n, e, f, j_c):
 
 
 def merge_pair(x1, x2, v1, v2, w1, w2, r1, r2, m1, m2):
-    """Merge two particles into a compact agglomerate (PHYSICS.md Sec. 6, seed S13).
+    """Merge two particles into a compact agglomerate (docs/physics.md 6, seed S13).
 
     Mass sum, momentum conserved, centre of mass, volume-conserving diameter, angular
     momentum about the new centre conserved.
@@ -483,7 +483,7 @@ def _demo():
     e_star = 230e9 / (2.0 * (1.0 - 0.27**2))
     j_c = cohesive_impulse(0.1, m / 2, d / 4, e_star, 1.5e-19, 0.4e-9)
     print(
-        "PHYSICS.md 10.10 check: m =",
+        "docs/physics.md 10.10 check: m =",
         f"{m:.5e}",
         "J_c(0.1 m/s) =",
         f"{j_c:.5e}",
@@ -499,7 +499,7 @@ def _demo():
         0.3,
     )
     print(
-        "PHYSICS.md 10.8 wall check: v+ =",
+        "docs/physics.md 10.8 wall check: v+ =",
         vw,
         "w+ =",
         ww,

@@ -1,6 +1,6 @@
 """Classical coagulation theory (Smoluchowski) and the observables to compare with it.
 
-PHYSICS.md 14. Kernels K (m^3/s) for a pair of spheres, sticking probability 1, no
+docs/physics.md 14. Kernels K (m^3/s) for a pair of spheres, sticking probability 1, no
 hydrodynamic interaction; with number concentration n (1/m^3) the collision rate per
 unit volume is K n_1 n_2 for two populations and (1/2) K n^2 within one, and a
 monodisperse start with a constant kernel decays as N(t) = N_0 / (1 + K n_0 t / 2).

@@ -36,10 +36,10 @@ class Config:
         limited by the collision rate, not by the particle relaxation time.
       capacity: number of particle slots (fixed; agglomerates free slots by masking).
       drag: ``"schiller_naumann"`` (default), ``"stokes"`` (the paper) or ``"none"``.
-      cohesion: cohesive impulse J_c: ``"consistent"`` (PHYSICS.md 4.2, default),
+      cohesion: cohesive impulse J_c: ``"consistent"`` (docs/physics.md 4.2, default),
         ``"seed_literal"`` (the paper's 0.238 form) or ``"none"``.
       criterion: agglomeration test: ``"kh_impulse"`` (J_c >= e m* v_n, default),
-        ``"zhou_li"`` (beta > 1, PHYSICS.md 5) or ``"none"`` (never merge).
+        ``"zhou_li"`` (beta > 1, docs/physics.md 5) or ``"none"`` (never merge).
       merge: merge sticking pairs into one agglomerate slot. With ``False`` a sticking
         pair is made perfectly inelastic in the normal direction instead.
       friction_load: Coulomb bound with cohesion: ``"seed"`` uses the compressive load
@@ -47,13 +47,13 @@ class Config:
       flow: optional fluid velocity field ``u(x, t) -> (dim,)`` written in JAX (m/s),
         added to ``Params.fluid_velocity``. ``None``: the uniform current only.
       faxen: add the Faxen term D^2/24 lap(u) and the fluid acceleration
-        rho_f V Du/Dt of a non-uniform ``flow`` (PHYSICS.md 2.1).
+        rho_f V Du/Dt of a non-uniform ``flow`` (docs/physics.md 2.1).
       cunningham: Cunningham slip correction of the drag (sub-micron particles).
       brownian: thermal (Ornstein-Uhlenbeck) forcing at ``Params.temperature``.
       brownian_bridge: with ``brownian``, also collide pairs whose Brownian path
         touches inside a step although the in-step path between its end points does
         not (a random event with the Brownian-bridge crossing probability,
-        PHYSICS.md 14); without it the collision rate converges to the true one
+        docs/physics.md 14); without it the collision rate converges to the true one
         only as sqrt(dt).
       porous_merge: size merged agglomerates with ``Params.porosity`` (else compact).
       n_rounds: collision rounds per step (each particle in at most one event a round,

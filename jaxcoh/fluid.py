@@ -1,4 +1,4 @@
-"""Fluid forces on a particle (PHYSICS.md 2) and their exact update over a step.
+"""Fluid forces on a particle (docs/physics.md 2) and their exact update over a step.
 
 Over one step the equation of motion is linearised as
 
@@ -68,7 +68,7 @@ def path_curvature(v, lam, a, s):
     return 2.0 * _e2(lam * s)[..., None] * (a - lam[..., None] * v)
 
 
-# Series of H(c) = var(x | v) / (s2 s^2 c) of the OU increment (PHYSICS.md 14),
+# Series of H(c) = var(x | v) / (s2 s^2 c) of the OU increment (docs/physics.md 14),
 # used at c < 0.5.
 _OU_H = (1.0 / 6.0, -1.0 / 60.0, 17.0 / 10080.0, -31.0 / 181440.0, 691.0 / 39916800.0,
          -5461.0 / 3113510400.0, 929569.0 / 5230697472000.0)
@@ -90,7 +90,7 @@ def _ou_h(c):
 def ou_noise(lam, s, s2, xi1, xi2):
     """Thermal (Ornstein-Uhlenbeck) increments of position and velocity over time s.
 
-    PHYSICS.md 14: with c = lam s, a = e^{-c} and s2 = kT/m,
+    docs/physics.md 14: with c = lam s, a = e^{-c} and s2 = kT/m,
     var_v = s2 (1 - a^2), var_x = s2 (2 c - 3 + 4 a - a^2) / lam^2,
     cov_xv = s2 (1 - a)^2 / lam, and the noise is
     ``noise_v = sqrt(var_v) xi1``,
@@ -198,7 +198,7 @@ def _flow_terms(config: Config, x, t):
 def coefficients(config: Config, params: Params, x, v, radius, mass, t):
     """Drag rate lam (n,) and constant acceleration a (n, dim) at the step start.
 
-    Implements PHYSICS.md 2.1: gravity and buoyancy once, Stokes drag times f(Re)
+    Implements docs/physics.md 2.1: gravity and buoyancy once, Stokes drag times f(Re)
     (Schiller-Naumann) or 1 (Stokes), the Faxen term and rho_f V Du/Dt for a
     non-uniform user flow, and the optional Cunningham slip correction.
     """

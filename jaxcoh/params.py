@@ -93,12 +93,12 @@ class Params:
 
     @classmethod
     def tio2(cls, dim: int = 2, **overrides) -> Params:
-        """Realistic rutile TiO2 in air at 20 C (PHYSICS.md 4.3)."""
+        """Realistic rutile TiO2 in air at 20 C (docs/physics.md 4.3)."""
         return cls.create(dim=dim, **overrides)
 
     @classmethod
     def seed(cls, dim: int = 2, **overrides) -> Params:
-        """The seed paper's own choices: e = 0.9, D_c = 0.02 nm (PHYSICS.md 4.3, 8.7).
+        """The seed paper's own choices: e = 0.9, D_c = 0.02 nm (docs/physics.md 4.3, 8.7).
 
         The paper's D_c is unphysical (400x the cohesion of 0.4 nm); this preset exists
         to reproduce its figures, next to the physical default :meth:`tio2`.
@@ -114,7 +114,7 @@ class Params:
     # ------------------------------------------------------------------ derived
     @property
     def effective_modulus(self) -> jax.Array:
-        """Pair E* = E / (2 (1 - nu^2)) for identical materials (Pa), PHYSICS.md 1."""
+        """Pair E* = E / (2 (1 - nu^2)) for identical materials (Pa), docs/physics.md 1."""
         return self.youngs_modulus / (2.0 * (1.0 - self.poisson_ratio**2))
 
     @property

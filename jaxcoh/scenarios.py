@@ -101,9 +101,9 @@ SCHEMA: dict[str, dict[str, Field]] = {
     },
     "model": {
         "drag": Field("schiller_naumann", "-", "drag law", "str", choices=DRAG_LAWS),
-        "cohesion": Field("consistent", "-", "cohesive impulse J_c (PHYSICS.md 4.2)",
+        "cohesion": Field("consistent", "-", "cohesive impulse J_c (docs/physics.md 4.2)",
                           "str", choices=COHESION_LAWS),
-        "criterion": Field("kh_impulse", "-", "agglomeration criterion (PHYSICS.md 5)",
+        "criterion": Field("kh_impulse", "-", "agglomeration criterion (docs/physics.md 5)",
                            "str", choices=CRITERIA),
         "merge": Field(True, "-", "merge sticking pairs into agglomerates", "bool"),
         "friction_load": Field("seed", "-", "Coulomb bound with cohesion", "str",

@@ -12,7 +12,7 @@ hypotheses and Figs. 1–7. Each figure is reproduced here twice, side by side:
   (`cohesion="seed_literal"`, eq. 10) and its agglomeration test stacked on top
   (`criterion="zhou_li"`, β > 1, eq. 12), Stokes drag;
 * **converged settings**: a time step small enough that the results stop changing (the
-  convergence is shown below) and the physical D_c = 0.4 nm (PHYSICS.md 4.3), same model
+  convergence is shown below) and the physical D_c = 0.4 nm (docs/physics.md 4.3), same model
   switches otherwise, so that only dt and D_c differ.
 
 All three hypotheses share one compiled step program per time step (a 2 m × 2 m box with
@@ -83,7 +83,7 @@ One particle falls from 1.8, 1.4 and 1.0 m in a 2 × 2 m box for 3 s (three drop
 side in one run, far apart). The paper's density ratio "ρ_p = 1.6 ρ_g" is read literally
 (ρ_p = 1.6 × 1.2 = 1.92 kg/m³: a 2 cm ball barely denser than air, so buoyancy and Stokes
 drag matter), and also as the engine's built-in case does (rutile TiO2, 4230 kg/m³, drag
-negligible: τ_p ≈ 5000 s), which is compared with the closed form of PHYSICS.md 10.4:
+negligible: τ_p ≈ 5000 s), which is compared with the closed form of docs/physics.md 10.4:
 bounce heights h_n = e^{2n} h_0, first impact at t_0 = √(2h_0/g), rest at
 T_∞ = t_0 (1+e)/(1−e) ≈ 8.6–11.5 s.
 
@@ -135,7 +135,7 @@ for ax, (key, f) in zip(axes, h1_runs.items()):
     ax.set_xlabel("t (s)")
 axes[0].set_ylabel("height y (m)"); axes[0].legend(fontsize=7)
 fig.suptitle("Fig. 1: height of one particle dropped from three heights "
-             "(dotted: drag-free closed form, PHYSICS.md 10.4)")
+             "(dotted: drag-free closed form, docs/physics.md 10.4)")
 plt.show()
 
 def rest_time(f, k, v_tol=0.05, y_tol=2e-3):

@@ -11,7 +11,7 @@ from the same initial state, so differences come from the parameters only; a sec
 per pair gives the spread). Changing A or U is a parameter change: one compiled program for
 the whole grid. The agglomeration rate is merges per unit time over the run.
 
-Critical sticking speed (PHYSICS.md 11): v_crit ∝ A^{5/6}, so a larger Hamaker constant
+Critical sticking speed (docs/physics.md 11): v_crit ∝ A^{5/6}, so a larger Hamaker constant
 sticks faster collisions; the air current carries the cloud into the right-hand wall,
 where particles pile up and meet at low speed.
 `JAXCOH_NOTEBOOK_QUICK=1` shrinks the cloud, the grid and the run.
@@ -91,7 +91,7 @@ print("d ln(1 + rate) / d ln A over the batch:", round(float(sens_a["slope"]), 3
       "+-", round(float(sens_a["stderr"]), 3) if np.isfinite(sens_a["stderr"]) else "n/a")
 
 # %% md
-## Brownian coagulation of sub-micron TiO2 in still air (PHYSICS.md 14)
+## Brownian coagulation of sub-micron TiO2 in still air (docs/physics.md 14)
 
 The built-in `brownian` case (`jaxcoh run brownian` writes the same comparison as
 `coagulation.png`): 200 equal 0.5 µm spheres at volume fraction 0.2 %, no air current, no

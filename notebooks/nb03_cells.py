@@ -8,12 +8,12 @@ Data: `calibration/data/rebound_pair.csv` (written by `calibration/make_data.py`
 noise σ = 0.01 m/s, synthetic with a known truth e = 0.83, κ = A/D_c² = 1.5e-19 J / (0.4 nm)²
 = 0.9375 N/m. The model is the engine itself (`jaxcoh.calibrate.rebound_problem`: one short
 simulation per impact speed, vmapped): v_n⁺ = e v_n − J_c/m*, J_c ∝ κ v_n^{−1/5}
-(PHYSICS.md 4, 12).
+(docs/physics.md 4, 12).
 
 1. fit e and κ directly (`free = ["restitution", "kappa"]`); 95 % intervals, correlations and
    the identifiability report from `calibrate.uncertainty` (Gauss–Newton at the optimum);
 2. free e, A and D_c instead: the data determine only A/D_c² (the 2 : 1 ridge in
-   ln A : ln D_c, PHYSICS.md 12), and the report says so instead of returning a point on the
+   ln A : ln D_c, docs/physics.md 12), and the report says so instead of returning a point on the
    ridge as a measurement; two fits from different D_c end at different (A, D_c) with the
    same A/D_c².
 

@@ -1,4 +1,4 @@
-"""Brownian forcing (PHYSICS.md 14): exact Ornstein-Uhlenbeck statistics.
+"""Brownian forcing (docs/physics.md 14): exact Ornstein-Uhlenbeck statistics.
 
 Free 0.5 um TiO2 spheres in air (no gravity, Stokes drag) on a lattice 10 um apart,
 so they never meet over the test (Brownian travel < 0.1 um): every particle is an
@@ -145,7 +145,7 @@ def test_noise_is_reproducible_and_differentiable_in_temperature():
 def test_bridge_variance_limits():
     """The unresolved (bridge) part of the in-step Brownian path: the full Brownian
     bridge 2 D s in the diffusive limit, a vanishing c^2/4 share of it in the
-    ballistic one, finite and monotone in between (PHYSICS.md 14)."""
+    ballistic one, finite and monotone in between (docs/physics.md 14)."""
     s2, lam = 2.0, 3.0
     for c in (1e4, 1e6):
         s = c / lam

@@ -1,4 +1,4 @@
-"""Smoluchowski kernels and the coagulation observables (PHYSICS.md 14)."""
+"""Smoluchowski kernels and the coagulation observables (docs/physics.md 14)."""
 
 import math
 
@@ -20,7 +20,7 @@ def test_kernels_closed_forms():
     # equal spheres without slip: 8 kT / (3 mu), independent of size
     for d in (0.2e-6, 1e-6, 5e-6):
         assert cg.brownian_kernel(p, d) == pytest.approx(8 * kt / (3 * mu), rel=1e-12)
-    # a primary meeting a volume-merged doublet: +1.3 % (PHYSICS.md 14)
+    # a primary meeting a volume-merged doublet: +1.3 % (docs/physics.md 14)
     d = 0.5e-6
     ratio = cg.brownian_kernel(p, d, d * 2 ** (1 / 3)) / cg.brownian_kernel(p, d)
     assert ratio == pytest.approx(1.013, abs=5e-4)
@@ -121,7 +121,7 @@ def test_brownian_coagulation_follows_smoluchowski():
     ~3 %), 920 steps at sigma = sqrt(4 D dt) / d = 0.3 with the Brownian-bridge
     contacts: ~45 s on two cores. Physics at this volume fraction: Smoluchowski's
     transient R / sqrt(pi D12 t) raises the merges over the first halving by ~8 %
-    over the constant-kernel N0 / (1 + K n0 t / 2) (PHYSICS.md 14 takes that as
+    over the constant-kernel N0 / (1 + K n0 t / 2) (docs/physics.md 14 takes that as
     holding to a few percent: it does not at 0.2 %), so the count is compared with
     the transient solution (Smoluchowski 1917; Friedlander, ch. 7): within 5 % at
     every frame past 0.1 t_half (measured: within 1.8 %; 1094 merges against 1077).
