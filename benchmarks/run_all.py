@@ -34,6 +34,7 @@ SCRIPTS = [
     ("roofline", "roofline.py", []),
     ("ensemble", "ensemble.py", []),
     ("gradient", "gradient.py", []),
+    ("startup", "startup.py", []),
 ]
 
 
