@@ -13,8 +13,10 @@ Usage::
   python benchmarks/startup.py --json             # 5 repeats
   python benchmarks/startup.py --json --repeats 3
 
-Prints ``{"cases": [{"command": ..., "wall_s": ..., "runs": [...], "status": ...}]}``
-plus metadata.
+Prints ``{"cases": [{"command": ..., "wall_s": ..., "cpu_s": ..., "runs": [...],
+"status": ...}]}`` plus metadata. ``cpu_s`` (the median user + system time of the
+child) tells the command's own cost from the machine's load when the machine is
+shared.
 """
 
 from __future__ import annotations
@@ -58,13 +60,19 @@ def _env() -> dict:
 
 
 def _time(argv, repeats: int, env: dict, cwd: str) -> dict:
-    runs, status = [], None
+    import resource
+
+    runs, cpu, status = [], [], None
     for _ in range(repeats):
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
         proc = subprocess.run(argv, capture_output=True, text=True, env=env, cwd=cwd)
         runs.append(time.perf_counter() - t0)
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu.append(r1.ru_utime - r0.ru_utime + r1.ru_stime - r0.ru_stime)
         status = proc.returncode
     return dict(wall_s=round(statistics.median(runs), 3),
+                cpu_s=round(statistics.median(cpu), 3),
                 runs=[round(r, 3) for r in runs], status=status)
 
 
@@ -114,7 +122,8 @@ def main(argv=None) -> int:
             cases.append(dict(command=name, **_time(cmd, repeats, env, tmp)))
             if not args.json:
                 c = cases[-1]
-                print(f"{c['wall_s']:7.2f} s  (exit {c['status']})  {name}")
+                print(f"{c['wall_s']:7.2f} s wall {c['cpu_s']:7.2f} s cpu  (exit "
+                      f"{c['status']})  {name}")
     out = dict(cases=cases, repeats=repeats, setup_run_s=round(setup_s, 1),
                python=platform.python_version(), machine=platform.machine(),
                cpus=os.cpu_count())
