@@ -55,9 +55,9 @@ _LAZY = {
 }
 
 _SUBMODULES = (
-    "agglomerate", "calibrate", "cli", "coagulation", "config", "contact", "ensemble",
-    "errors", "fluid", "initial", "io", "neighbors", "params", "plot", "scenarios",
-    "simulate", "state", "step",
+    "agglomerate", "calibrate", "cli", "coagulation", "cohesion", "config", "contact",
+    "ensemble", "errors", "fluid", "initial", "io", "neighbors", "params", "plot",
+    "presets", "scenarios", "simulate", "state", "step", "tables",
 )
 
 if TYPE_CHECKING:  # pragma: no cover
