@@ -55,7 +55,8 @@ _LAZY = {
 }
 
 _SUBMODULES = (
-    "agglomerate", "calibrate", "cli", "coagulation", "cohesion", "config", "contact",
+    "agglomerate", "broad", "calibrate", "cli", "coagulation", "cohesion", "config",
+    "contact", "events", "flight", "resting", "response", "schedule", "toi",
     "ensemble", "errors", "fluid", "initial", "io", "neighbors", "params", "plot",
     "presets", "scenarios", "simulate", "state", "step", "tables",
 )

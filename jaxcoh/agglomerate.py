@@ -1,4 +1,4 @@
-"""Agglomeration: merging a sticking pair into one slot (PHYSICS.md 5, 6).
+"""Agglomeration: merging a sticking pair into one slot (docs/physics.md 5, 6).
 
 The criterion itself (``kh_impulse`` or ``zhou_li``, never both) is
 :mod:`jaxcoh.cohesion`; this module builds the merged body. Mass,

@@ -1,6 +1,6 @@
-"""Hard-sphere impulses with friction and cohesion (PHYSICS.md 1, 3, 4, 5).
+"""Hard-sphere impulses with friction and cohesion (docs/physics.md 1, 3, 4, 5).
 
-Conventions (PHYSICS.md 1): ``n`` points from particle 1 to particle 2 (for a wall:
+Conventions (docs/physics.md 1): ``n`` points from particle 1 to particle 2 (for a wall:
 from the particle towards the wall), ``G = v1 - v2``, ``v_n = n . G > 0`` on approach,
 ``J`` is the impulse on particle 1 (particle 2 receives ``-J``). Spin updates are
 ``w1 += (r1/I1) n x J`` and ``w2 += (r2/I2) n x J`` with ``I = 2/5 m r^2``.
@@ -76,7 +76,7 @@ relaxed_stick = cohesion.relaxed_stick
 def stick_or_slide(g_ct, m_eff, bound):
     """Tangential impulse that stops the contact-point slip G_ct, or slides.
 
-    PHYSICS.md 3: the sticking impulse -(2/7) m* G_ct applies when
+    docs/physics.md 3: the sticking impulse -(2/7) m* G_ct applies when
     (2/7) m* |G_ct| <= ``bound`` (f times the normal load); otherwise the contact
     slides with -bound t, t = G_ct / |G_ct| (zero slip: zero impulse, double-where).
     """
@@ -90,7 +90,7 @@ def stick_or_slide(g_ct, m_eff, bound):
 def impulse(n, g_c, v_n, m_eff, e, f, j_c, net_load: bool = False):
     """Impulse J on particle 1 of a colliding pair (or a particle at a wall).
 
-    PHYSICS.md 3 and 4.1: J = (J_c - (1+e) m* v_n) n + J_t, with the sticking
+    docs/physics.md 3 and 4.1: J = (J_c - (1+e) m* v_n) n + J_t, with the sticking
     tangential impulse -(2/7) m* G_ct when (2/7) m* |G_ct| <= f P, else the sliding
     one -f P t (:func:`stick_or_slide`). P = (1+e) m* v_n + J_c (the paper's
     convention) or, with ``net_load``, max((1+e) m* v_n - J_c, 0).

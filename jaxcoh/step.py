@@ -1,7 +1,7 @@
 """The pure state-update step: ``step(params, state, nbrs) -> (state, nbrs, info)``.
 
 ``make_step`` is a short pipeline of small pure phases (docs/physics.md 7, 9;
-DESIGN.md "The step as phases"), each in its own module:
+the README ("How the step works")), each in its own module:
 
 1. fluid coefficients at the step start and the bodies' in-step flight
    (:mod:`jaxcoh.fluid`, :mod:`jaxcoh.flight`: one path model chosen once);
