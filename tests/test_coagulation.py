@@ -1,5 +1,6 @@
 """Smoluchowski kernels and the coagulation observables (docs/physics.md 14)."""
 
+import dataclasses
 import math
 
 import jax
@@ -224,11 +225,10 @@ def _run_boxes(cfg, p, positions, radii, velocities, n_steps, record, cutoff, sk
     f = jax.jit(lambda s: jax.lax.map(one, s), compiler_options=FAST)
     fr = jax.tree.map(np.asarray, f(st))
     assert int(np.bitwise_or.reduce(fr["status"].ravel())) == 0
-    first = obs(st, jc.StepInfo(**{k: jnp.zeros(len(positions), jnp.int32)
-                                   for k in ("status", "merges")}, **{
-        k: None for k in ("pair_collisions", "wall_collisions", "merges_soft",
-                          "wall_impulse", "cohesive_impulse", "overlaps",
-                          "max_overlap", "candidates")}))
+    counted = ("status", "merges")
+    first = obs(st, jc.StepInfo(**{
+        f.name: (jnp.zeros(len(positions), jnp.int32) if f.name in counted else None)
+        for f in dataclasses.fields(jc.StepInfo)}))
     return {k: np.concatenate([np.asarray(first[k])[:, None], fr[k]], axis=1)
             for k in fr}
 
