@@ -1,20 +1,26 @@
-"""Impulse kernels: random-collision invariants (PHYSICS.md 10.9), cohesion (10.10-10.11).
+"""Impulse kernels: random-collision invariants (PHYSICS.md 3, 10.9), cohesion (10.10,
+10.11).
 
 Property-based: hypothesis draws masses, radii, velocities, spins, normals, e, f and
-the cohesive impulse; every invariant is a conservation law or a closed form.
+the cohesive impulse; every invariant is a conservation law or a closed form. The
+conservation laws are checked on the bodies a real two-body step (``jc.make_step``)
+returns, so the library applies its own impulse; the kernel alone is checked against
+the closed forms of PHYSICS.md 3 (restitution law, stick and slide).
 """
 
+import functools
 import math
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 import jaxcoh as jc
 from jaxcoh import contact
+from tests._util import no_fluid
 
 floats = lambda lo, hi: st.floats(lo, hi, allow_nan=False, allow_infinity=False)
 
@@ -24,16 +30,18 @@ def _unit(v):
     return v / np.linalg.norm(v)
 
 
-def _collide(m1, m2, r1, r2, v1, v2, w1, w2, n, e, f, j_c):
-    """Apply the impulse kernel to one pair; returns post-collision (v1, v2, w1, w2)."""
-    g_c = v1 - v2 + r1 * np.cross(w1, n) + r2 * np.cross(w2, n)
+def _approaching_normal(nvec, v1, v2):
+    """The unit normal along +-nvec that makes the pair approach (v_n = n.(v1-v2) > 0):
+    every drawn pair collides (no example is thrown away for moving apart)."""
+    assume(np.linalg.norm(nvec) > 1e-3)
+    n = _unit(nvec)
     v_n = float(n @ (v1 - v2))
-    m_eff = m1 * m2 / (m1 + m2)
-    j = np.asarray(contact.impulse(jnp.asarray(n), jnp.asarray(g_c), jnp.asarray(v_n),
-                                   jnp.asarray(m_eff), e, f, jnp.asarray(j_c)))
-    i1, i2 = 0.4 * m1 * r1**2, 0.4 * m2 * r2**2
-    return (v1 + j / m1, v2 - j / m2, w1 + r1 / i1 * np.cross(n, j),
-            w2 + r2 / i2 * np.cross(n, j), j, v_n)
+    assume(abs(v_n) > 1e-6)
+    return (n, v_n) if v_n > 0 else (-n, -v_n)
+
+
+def _tangential(a, n):
+    return a - (n @ a) * n
 
 
 vec = st.lists(floats(-3, 3), min_size=3, max_size=3)
@@ -43,50 +51,117 @@ vec = st.lists(floats(-3, 3), min_size=3, max_size=3)
 @given(m1=floats(0.1, 10), m2=floats(0.1, 10), r1=floats(0.05, 1), r2=floats(0.05, 1),
        v1=vec, v2=vec, w1=vec, w2=vec, nvec=vec, e=floats(0, 1), f=floats(0, 1),
        cohesion=floats(0, 1))
-def test_random_collision_invariants(m1, m2, r1, r2, v1, v2, w1, w2, nvec, e, f,
+def test_impulse_kernel_closed_forms(m1, m2, r1, r2, v1, v2, w1, w2, nvec, e, f,
                                      cohesion):
-    if np.linalg.norm(nvec) < 1e-3:
-        return
-    n = _unit(nvec)
+    """PHYSICS.md 3 and 4.1 for the kernel's J (applied here as J on 1, -J on 2 at the
+    contact point): n.(v1+ - v2+) = -e v_n + J_c/m*; stick (by the closed-form
+    criterion) leaves no tangential contact velocity; slide has |J_t| = f P; kinetic
+    energy does not rise."""
     v1, v2, w1, w2 = map(np.asarray, (v1, v2, w1, w2))
-    v_n = float(n @ (v1 - v2))
-    if v_n <= 1e-6:
-        return  # only approaching pairs collide
+    n, v_n = _approaching_normal(nvec, v1, v2)
     m_eff = m1 * m2 / (m1 + m2)
     j_c = cohesion * e * m_eff * v_n  # never more than stops the separation
-    x1 = np.zeros(3)
-    x2 = (r1 + r2) * n
-    u1, u2, o1, o2, j, _ = _collide(m1, m2, r1, r2, v1, v2, w1, w2, n, e, f, j_c)
+    g_c = v1 - v2 + r1 * np.cross(w1, n) + r2 * np.cross(w2, n)
+    j = np.asarray(contact.impulse(jnp.asarray(n), jnp.asarray(g_c), jnp.asarray(v_n),
+                                   jnp.asarray(m_eff), e, f, jnp.asarray(j_c)))
     i1, i2 = 0.4 * m1 * r1**2, 0.4 * m2 * r2**2
-    p0, p1 = m1 * v1 + m2 * v2, m1 * u1 + m2 * u2
-    scale = m1 * np.abs(v1).max() + m2 * np.abs(v2).max() + 1e-300
-    np.testing.assert_allclose(p1, p0, atol=1e-12 * scale)
-    # Angular momentum about an arbitrary fixed point.
-    o = np.array([0.3, -1.7, 2.2])
-    ang = lambda a, b, c, d: (m1 * np.cross(x1 - o, a) + m2 * np.cross(x2 - o, b)
-                              + i1 * c + i2 * d)
-    np.testing.assert_allclose(ang(u1, u2, o1, o2), ang(v1, v2, w1, w2),
-                               atol=1e-11 * (scale * 5 + i1 * 3 + i2 * 3))
+    u1, u2 = v1 + j / m1, v2 - j / m2
+    o1, o2 = w1 + r1 / i1 * np.cross(n, j), w2 + r2 / i2 * np.cross(n, j)
     ke = lambda a, b, c, d: 0.5 * (m1 * a @ a + m2 * b @ b + i1 * c @ c + i2 * d @ d)
     assert ke(u1, u2, o1, o2) <= ke(v1, v2, w1, w2) * (1 + 1e-12) + 1e-300
     # Normal restitution law with cohesion: v_n+ = -e v_n + J_c / m*.
     assert float(n @ (u1 - u2)) == pytest.approx(-e * v_n + j_c / m_eff, abs=1e-10)
-    # Stick <=> v_n / |G_ct| >= 2 / (7 f (1+e)) without cohesion (seed load with J_c).
-    g_c = v1 - v2 + r1 * np.cross(w1, n) + r2 * np.cross(w2, n)
-    g_ct = g_c - (n @ g_c) * n
-    slip = np.linalg.norm(g_ct)
+    # Stick iff (2/7) m* |G_ct| <= f P with the seed load P = (1+e) m* v_n + J_c.
+    slip = np.linalg.norm(_tangential(g_c, n))
     load = (1 + e) * m_eff * v_n + j_c
     sticks = (2 / 7) * m_eff * slip <= f * load
     gc_after = u1 - u2 + r1 * np.cross(o1, n) + r2 * np.cross(o2, n)
-    gct_after = gc_after - (n @ gc_after) * n
     if sticks:
-        np.testing.assert_allclose(gct_after, 0.0, atol=1e-10 * (1 + slip))
+        np.testing.assert_allclose(_tangential(gc_after, n), 0.0, atol=1e-10 * (1 + slip))
     else:
-        # Sliding: the tangential impulse is exactly f times the load.
-        jt = j - (j @ n) * n
+        # Sliding: the tangential impulse is f times the load, against the slip.
+        jt = _tangential(j, n)
         assert np.linalg.norm(jt) == pytest.approx(f * load, rel=1e-10)
-    if j_c == 0 and slip > 1e-9:
-        assert sticks == (v_n / slip >= 2 / (7 * f * (1 + e)) if f > 0 else False)
+        if f * load > 1e-6 * np.linalg.norm(j):  # J_t resolved beside J_n
+            assert jt @ _tangential(g_c, n) < 0
+
+
+# A real two-body step in 3-D vacuum (no gravity, drag or cohesion): one compilation
+# for every drawn pair (masses, radii, e and f are arrays, not static).
+CFG_PAIR = jc.Config(dim=3, box=(2.0, 2.0, 2.0), dt=1e-3, capacity=2, drag="none",
+                     cohesion="none", criterion="none")
+
+
+@functools.cache
+def _pair_step():
+    return jax.jit(jc.make_step(CFG_PAIR))
+
+
+@settings(max_examples=100, deadline=None)
+@given(m1=floats(0.1, 10), m2=floats(0.1, 10), r1=floats(0.05, 0.3),
+       r2=floats(0.05, 0.3), v1=vec, v2=vec, w1=vec, w2=vec, nvec=vec,
+       e=floats(0.05, 1), f=floats(0, 1), gap=floats(0.05, 0.7))
+def test_two_body_step_conserves_and_obeys_closed_forms(m1, m2, r1, r2, v1, v2, w1, w2,
+                                                        nvec, e, f, gap):
+    """PHYSICS.md 3 invariants 1-5 on the bodies the library's step returns: a pair
+    meets inside one step (the contact time and normal solved here from the straight
+    flight), collides once and flies apart."""
+    v1, v2, w1, w2 = map(np.asarray, (v1, v2, w1, w2))
+    n0, vn0 = _approaching_normal(nvec, v1, v2)
+    dt, big_r = CFG_PAIR.dt, r1 + r2
+    x1 = np.full(3, 1.0)
+    x2 = x1 + (big_r + gap * vn0 * dt) * n0
+    # Contact time: |D - G t| = R with D = x2 - x1, G = v1 - v2 (first root).
+    d, g = x2 - x1, v1 - v2
+    b, gg = d @ g, g @ g
+    disc = b * b - gg * (d @ d - big_r**2)
+    assume(disc > 0)
+    t_c = (b - math.sqrt(disc)) / gg
+    assume(0 < t_c < 0.9 * dt)
+    n = (d - g * t_c) / big_r
+    v_n = float(n @ g)
+    assume(v_n > 1e-3)  # a real approach at the contact (not a graze)
+    p = no_fluid(dim=3, gravity=False, restitution=e, friction=f)
+    s0 = jc.init_state(CFG_PAIR, p, [x1, x2], [r1, r2], velocity=[v1, v2],
+                       spin=[w1, w2], mass=[m1, m2])
+    s, _, info = _pair_step()(p, s0, jc.allocate(CFG_PAIR, s0))
+    assert int(info.pair_collisions) == 1 and int(info.wall_collisions) == 0
+    assert int(info.status) == 0
+    y1, y2 = np.asarray(s.position)
+    u1, u2 = np.asarray(s.velocity)
+    o1, o2 = np.asarray(s.spin)
+    i1, i2 = 0.4 * m1 * r1**2, 0.4 * m2 * r2**2
+    scale = m1 * np.abs(v1).max() + m2 * np.abs(v2).max() + m1 * r1 * np.abs(w1).max() \
+        + m2 * r2 * np.abs(w2).max() + 1e-3
+    # 1. linear momentum; 2. angular momentum about a fixed point (free flight before
+    # and after the impact conserves it too).
+    np.testing.assert_allclose(m1 * u1 + m2 * u2, m1 * v1 + m2 * v2, rtol=0,
+                               atol=1e-12 * scale)
+    o = np.array([0.3, -1.7, 2.2])
+    ang = lambda a, b, c, dd, xa, xb: (m1 * np.cross(xa - o, a) + m2 * np.cross(xb - o, b)
+                                       + i1 * c + i2 * dd)
+    np.testing.assert_allclose(ang(u1, u2, o1, o2, y1, y2), ang(v1, v2, w1, w2, x1, x2),
+                               rtol=0, atol=1e-11 * scale * 5)
+    # 3. kinetic energy does not rise.
+    ke = lambda a, b, c, dd: 0.5 * (m1 * a @ a + m2 * b @ b + i1 * c @ c + i2 * dd @ dd)
+    assert ke(u1, u2, o1, o2) <= ke(v1, v2, w1, w2) * (1 + 1e-12)
+    # 4. restitution law along the contact normal.
+    assert float(n @ (u1 - u2)) == pytest.approx(-e * v_n, abs=1e-9 * (1 + v_n))
+    # 5. stick iff v_n / |G_ct| >= 2 / (7 f (1+e)) (PHYSICS.md 3); then the contact
+    # point stops slipping; otherwise |J_t| = f (1+e) m* v_n.
+    g_c = g + r1 * np.cross(w1, n) + r2 * np.cross(w2, n)
+    slip = float(np.linalg.norm(_tangential(g_c, n)))
+    m_eff = m1 * m2 / (m1 + m2)
+    margin = 7 * f * (1 + e) * v_n - 2 * slip  # >= 0: stick
+    gc_after = u1 - u2 + r1 * np.cross(o1, n) + r2 * np.cross(o2, n)
+    boundary = abs(margin) < 1e-9 * (1 + slip)  # both outcomes round-off apart there
+    if margin > 0 and not boundary:
+        np.testing.assert_allclose(_tangential(gc_after, n), 0.0, rtol=0,
+                                   atol=1e-9 * (1 + slip))
+    elif not boundary:
+        jt = _tangential(m1 * (u1 - v1), n)
+        assert np.linalg.norm(jt) == pytest.approx(f * (1 + e) * m_eff * v_n,
+                                                   rel=1e-9, abs=1e-12)
 
 
 def test_kernels_float32_match_float64():
