@@ -43,15 +43,29 @@ def test_critical_velocity_table_and_scaling():
     assert v_crit_zl(1e-6) / v_crit_kh(1e-6) == pytest.approx(
         (0.2718 * E) ** (5 / 6), rel=2e-3)
     assert v_crit_zl(1e-6) / v_crit_kh(1e-6) == pytest.approx(0.309, abs=2e-3)
-    d = np.array([1e-6, 10e-6, 100e-6])
-    slope = np.polyfit(np.log(d), np.log([v_crit_kh(x) for x in d]), 1)[0]
-    assert slope == pytest.approx(-5 / 6, abs=1e-9)
-    # The library's own closed form agrees.
+    # The library's critical velocity (kh_impulse) against PHYSICS.md 11's table and
+    # its closed-form size exponent d^(-5/6) for equal spheres.
     cfg = jc.Config(dim=3, box=(1e-3,) * 3, capacity=2)
     p = jc.Params.tio2(dim=3)
+
+    def v_lib(d):
+        m = RHO * math.pi * d**3 / 6
+        return agglomerate.critical_velocity(cfg, p, m, m, d / 2, d / 2)
+
+    for d, table in ((0.3e-6, 0.365), (1e-6, 0.134), (10e-6, 0.0196), (100e-6, 2.88e-3),
+                     (20e-3, 3.48e-5)):
+        assert v_lib(d) == pytest.approx(table, rel=5e-3), d
+        assert v_lib(d) == pytest.approx(v_crit_kh(d), rel=1e-9), d
+    for d1, d2 in ((1e-6, 10e-6), (1e-6, 20e-3)):
+        slope = math.log(v_lib(d2) / v_lib(d1)) / math.log(d2 / d1)
+        assert slope == pytest.approx(-5 / 6, abs=1e-9)
+    # Zhou-Li: every entry x (0.2718 e)^(5/6) = 0.309 (PHYSICS.md 11).
+    zl = cfg.replace(criterion="zhou_li")
     m = RHO * math.pi * 1e-18 / 6
-    assert agglomerate.critical_velocity(cfg, p, m, m, 0.5e-6, 0.5e-6) == pytest.approx(
-        v_crit_kh(1e-6), rel=1e-9)
+    assert agglomerate.critical_velocity(zl, p, m, m, 0.5e-6, 0.5e-6) == pytest.approx(
+        v_crit_zl(1e-6), rel=1e-9)
+    assert agglomerate.critical_velocity(zl, p, m, m, 0.5e-6, 0.5e-6) / v_lib(
+        1e-6) == pytest.approx(0.309, abs=2e-3)
 
 
 # One compiled set-up for every head-on pair: two spheres in a 1 mm vacuum box,
@@ -92,12 +106,16 @@ def test_sticks_below_and_rebounds_above_v_crit(crit, vfun):
         np.testing.assert_array_equal(np.asarray(tot.pair_collisions), [1, 1, 1, 1])
         # Rebound speed above v_crit: v_n+ = -e v + J_c / m* (separating).
         v = 2.0 * vc
-        m = RHO * math.pi * d**3 / 6
         rel = float(s.velocity[3, 1, 0] - s.velocity[3, 0, 0])
         if crit == "kh_impulse":
             j_c_over_m = E * vc ** 1.2 / v ** 0.2  # J_c/m* = e vc^(6/5) v^(-1/5)
             assert rel == pytest.approx(E * v - j_c_over_m, rel=1e-9)
-        assert m > 0
+        else:  # Zhou-Li: beta <= 1 separates with its restitution (PHYSICS.md 5)
+            assert rel == pytest.approx(E * v, rel=1e-9)
+        # Momentum of each pair (equal masses, merged or not): the centre of mass
+        # stays at rest.
+        mom = (np.asarray(s.mass)[..., None] * np.asarray(s.velocity)).sum(axis=1)
+        np.testing.assert_allclose(mom, 0.0, atol=1e-12 * v * float(s.mass[0, 0]))
 
 
 def test_tio2_pair_agglomerates_and_merge_bookkeeping():
@@ -125,10 +143,17 @@ def test_tio2_pair_agglomerates_and_merge_bookkeeping():
     g = v0[0] - v0[1]
     ke0 = 0.5 * m * (v0**2).sum()
     ke1 = 0.5 * 2 * m * (np.asarray(s.velocity[0, 0]) ** 2).sum()
-    spin_ke = 0.5 * 0.4 * 2 * m * float(s.radius[0, 0]) ** 2 * float(
-        (np.asarray(s.spin[0, 0]) ** 2).sum())
-    assert ke0 - ke1 - spin_ke == pytest.approx(0.5 * (m / 2) * (g @ g) - spin_ke,
-                                                rel=1e-9)
+    assert ke0 - ke1 == pytest.approx(0.5 * (m / 2) * (g @ g), rel=1e-9)
+    # Spin (PHYSICS.md 6): angular momentum about the new centre of mass. For equal
+    # masses L = (m/2) (x1 - x2) x (v1 - v2), constant in free flight (so the same at
+    # the contact as at the start), and w = L / ((2/5) 2m r_a^2).
+    x0 = np.asarray(batch.position[0])
+    ang = 0.5 * m * np.cross(x0[0] - x0[1], g)
+    r_a = 2 ** (1 / 3) * d / 2
+    w_expected = ang / (0.4 * 2 * m * r_a**2)
+    assert abs(w_expected[2]) > 1e3  # an oblique merge really spins the agglomerate
+    np.testing.assert_allclose(np.asarray(s.spin[0, 0]), w_expected, rtol=1e-9,
+                               atol=1e-9 * abs(w_expected[2]))
 
 
 def _outcomes_from(cfg, batch):
@@ -244,6 +269,22 @@ def test_growth_past_cutoff_reallocates():
     assert res.reallocations >= 1
     assert int(res.totals.merges) > 10
     assert int(res.totals.status) == 0
+    # The regrown run equals one that had room from the start (a cutoff covering the
+    # largest agglomerate of the whole run), as test_ensemble's overflow check does.
+    roomy_cut = 2 * 1.1 * float(np.asarray(res.state.radius).max()) + 2 * reach
+    roomy = jc.simulate.run(cfg.replace(cutoff=roomy_cut), p, st, 1000, chunk_steps=250,
+                            record_every=0)
+    assert roomy.reallocations == 0 and int(roomy.totals.status) == 0
+    for name in ("merges", "pair_collisions", "wall_collisions"):
+        assert int(getattr(res.totals, name)) == int(getattr(roomy.totals, name)), name
+    np.testing.assert_array_equal(np.asarray(res.state.alive),
+                                  np.asarray(roomy.state.alive))
+    np.testing.assert_array_equal(np.asarray(res.state.n_primary),
+                                  np.asarray(roomy.state.n_primary))
+    np.testing.assert_allclose(np.asarray(res.state.position),
+                               np.asarray(roomy.state.position), rtol=0, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(res.state.velocity),
+                               np.asarray(roomy.state.velocity), rtol=0, atol=1e-12)
 
 
 def test_large_travel_per_step_hits_and_misses_exactly():
