@@ -1,6 +1,7 @@
 """Round trips: npz + JSON, VTK (read back with xml.etree), extended XYZ (read as
 text); checkpoint-resume bit-identity; same seed, same result."""
 
+import dataclasses
 import json
 import xml.etree.ElementTree as ET
 
@@ -47,8 +48,14 @@ def test_npz_round_trip_is_exact(small, saved):
     case, config, params, _, _ = small
     res, out = saved
     data = io.load_run(out)
-    assert data.config == config.replace(flow=None) or data.config.box == config.box
-    assert data.config.dt == config.dt and data.config.capacity == config.capacity
+    # Every Config field and every Params field (values and dtypes) comes back.
+    assert config.flow is None  # a uniform current: nothing to rebuild
+    for f in dataclasses.fields(jc.Config):
+        assert getattr(data.config, f.name) == getattr(config, f.name), f.name
+    assert data.config == config
+    for f in dataclasses.fields(jc.Params):
+        a, b = np.asarray(getattr(data.params, f.name)), np.asarray(getattr(params, f.name))
+        assert a.dtype == b.dtype and np.array_equal(a, b), f.name
     for name in res.frames:
         assert np.array_equal(data.frames[name], res.frames[name]), name
         assert data.frames[name].dtype == res.frames[name].dtype
@@ -56,10 +63,6 @@ def test_npz_round_trip_is_exact(small, saved):
               "time", "key"):
         assert np.array_equal(np.asarray(getattr(data.state, f)),
                               np.asarray(getattr(res.state, f))), f
-    for f in ("restitution", "hamaker", "contact_distance", "gravity",
-              "fluid_velocity"):
-        assert np.array_equal(np.asarray(getattr(data.params, f)),
-                              np.asarray(getattr(params, f))), f
     meta = json.loads((out / "run.json").read_text())
     assert set(meta["versions"]) >= {"jaxcoh", "jax", "jax-md"}
     assert meta["versions"]["jax"] and meta["versions"]["jax-md"]
@@ -70,13 +73,19 @@ def test_npz_round_trip_is_exact(small, saved):
 
 
 def test_reloaded_run_continues_like_the_original(small, saved):
-    """The reloaded config/params/state drive the same next chunk bit for bit."""
+    """The reloaded config/params/state, through a runner built from the reloaded
+    config, drive the same next chunk bit for bit (a load that lost drag, cohesion or
+    any setting would run a different step)."""
     _, config, params, _, runner = small
     res, out = saved
     data = io.load_run(out)
     a = runner.chunk(params, res.state, jc.allocate(config, res.state))[0]
-    b = runner.chunk(data.params, data.state, jc.allocate(data.config, data.state))[0]
-    assert np.array_equal(np.asarray(a.position), np.asarray(b.position))
+    reloaded = simulate.Runner(data.config, runner.chunk_steps, runner.record_every)
+    b = reloaded.chunk(data.params, data.state, jc.allocate(data.config, data.state))[0]
+    for f in ("position", "velocity", "spin", "radius", "mass", "alive", "time"):
+        assert np.array_equal(np.asarray(getattr(a, f)), np.asarray(getattr(b, f))), f
+    # The chunk really moved the bodies (drag and flight), so the comparison bites.
+    assert not np.array_equal(np.asarray(a.velocity), np.asarray(res.state.velocity))
 
 
 def test_vtk_export_reads_back(saved, tmp_path):
