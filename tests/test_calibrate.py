@@ -4,12 +4,14 @@ import json
 
 import jax
 import jax.numpy as jnp
+import matplotlib.image
 import numpy as np
 import pytest
 from jax.test_util import check_grads
 
 import jaxcoh as jc
 from jaxcoh import calibrate as cal
+from jaxcoh import contact
 from jaxcoh.simulate import rollout
 
 pytestmark = pytest.mark.filterwarnings(
@@ -51,8 +53,6 @@ def test_transforms_round_trip(truth):
 
 def test_rebound_is_the_closed_form(truth, pair_problem):
     """v+ = e v - J_c / m* for a head-on pair (PHYSICS.md 4.1), wall: v+ = e v."""
-    from jaxcoh import contact
-
     m = jc.state.sphere_mass(RADIUS, 4230.0)
     cfg = jc.Config(dim=2, box=(1.0, 1.0))
     jcoh = contact.cohesive_impulse(cfg, truth, jnp.asarray(m), jnp.asarray(m),
@@ -88,12 +88,27 @@ def test_noisy_truth_inside_95_percent_interval(truth, pair_problem):
                           hamaker=1.3 * truth.hamaker)
     res = cal.fit(noisy, start, ["e", "kappa"], max_steps=150, polish=4)
     u = res.uncertainty
-    for label, true in (("restitution", E_TRUE),
-                        ("cohesion_strength", float(truth.cohesion_strength))):
+    # The pair rebound is linear in (e, kappa): y = e v - kappa g(v), with
+    # g = J_c / (kappa m*) from PHYSICS.md 4.2, so the standard errors are exactly
+    # sigma sqrt(diag((J^T J)^-1)) with J = [v, -g(v)] (computed here, not by the
+    # library). The library's interval (symmetric in logit e and ln kappa) must have
+    # the width 2 x 1.96 se to first order in se.
+    m = jc.state.sphere_mass(RADIUS, 4230.0)
+    m_eff, r_eff = m / 2, RADIUS / 2
+    e_star = 230e9 / (2 * (1 - 0.27**2))
+    g = r_eff / 6 * contact.HERTZ_TIME * (m_eff**2 / (r_eff * e_star**2 * SPEEDS)
+                                          ) ** 0.2 / m_eff
+    jac = np.stack([SPEEDS, -g], axis=1) / sigma
+    cov = np.linalg.inv(jac.T @ jac)
+    se = np.sqrt(np.diag(cov))
+    kappa = float(truth.cohesion_strength)
+    for k, (label, true) in enumerate((("restitution", E_TRUE),
+                                       ("cohesion_strength", kappa))):
         lo, hi = u.interval(label)
         assert lo < true < hi, (label, lo, true, hi)
-        assert 0 < hi - lo < 0.5 * true  # an interval, not everything
-    assert abs(u.correlation[0, 1]) < 1.0
+        assert hi - lo == pytest.approx(2 * 1.959963984540054 * se[k], rel=0.02), label
+        assert u.se[k] == pytest.approx(se[k], rel=0.01), label
+    assert u.correlation[0, 1] == pytest.approx(cov[0, 1] / (se[0] * se[1]), abs=0.01)
 
 
 def test_a_dc_ridge_reported(truth, pair_problem):
@@ -215,15 +230,44 @@ def test_gradients_finite_at_singular_points():
         q = p.replace(restitution=theta[0], hamaker=theta[1] * p.hamaker,
                       friction=theta[2])
         s1, _, tot, _ = rollout(step, q, s.replace(velocity=v), nbrs, 8)
-        return jnp.sum(s1.position) * 1e4 + jnp.sum(s1.velocity) + tot.merges_soft, tot
+        # Weighted per slot: plain sums of an equal-mass pair's positions and
+        # velocities are conserved by the collision (no gradient to check).
+        w = jnp.arange(1.0, cfg.capacity + 1)[:, None]
+        val = jnp.sum(w * s1.position) * 1e4 + jnp.sum(w * s1.velocity)
+        return val + tot.merges_soft, tot
 
+    theta = jnp.asarray([E_TRUE, 1.0, 0.3])
     (val, tot), grads = jax.jit(jax.value_and_grad(f, argnums=(0, 1), has_aux=True))(
-        jnp.asarray([E_TRUE, 1.0, 0.3]), s.velocity)
+        theta, s.velocity)
     assert int(tot.pair_collisions) >= 1
     assert np.isfinite(float(val))
     for gr in grads:
         assert np.all(np.isfinite(np.asarray(gr)))
-    assert np.any(np.asarray(grads[0]) != 0)
+    # Finite is not enough: where the events do not change under +-h the gradient
+    # equals central differences, through the zero-slip (head-on) collision too.
+    fj = jax.jit(f)
+
+    def fd(th, v):
+        return float(fj(th, v)[0])
+
+    h = 1e-6
+    g_theta = np.asarray(grads[0])
+    assert abs(g_theta[0]) > 1e-3  # the restitution moves the end state
+    for k in range(3):
+        d = jnp.zeros(3).at[k].set(h)
+        assert int(fj(theta + d, s.velocity)[1].pair_collisions) == int(
+            tot.pair_collisions)
+        num = (fd(theta + d, s.velocity) - fd(theta - d, s.velocity)) / (2 * h)
+        assert g_theta[k] == pytest.approx(num, rel=1e-5, abs=1e-8 * np.abs(
+            g_theta).max()), k
+    g_vel = np.asarray(grads[1])
+    for i, k in ((0, 0), (0, 1), (1, 0), (1, 1)):  # the head-on pair, both axes
+        d = jnp.zeros_like(s.velocity).at[i, k].set(h)
+        num = (fd(theta, s.velocity + d) - fd(theta, s.velocity - d)) / (2 * h)
+        assert g_vel[i, k] == pytest.approx(num, rel=1e-5, abs=1e-8 * np.abs(
+            g_vel).max()), (i, k)
+    # Dead slots take part in nothing: their velocities move nothing.
+    np.testing.assert_array_equal(g_vel[4:], 0.0)
 
 
 # ------------------------------------------------------------------ other observables
@@ -240,8 +284,14 @@ def test_agglomeration_soft_count_gradient_and_ensemble():
     def soft(z):
         return pr.predict(par.to_params(z, p))[-1]
 
-    g = float(jax.grad(soft)(par.to_z(p))[0])
+    z0 = par.to_z(p)
+    g = float(jax.grad(soft)(z0)[0])
     assert np.isfinite(g) and g > 0
+    # The same slope by central differences of the ensemble's soft count (ln kappa).
+    h = 1e-4
+    fsoft = jax.jit(soft)
+    num = (float(fsoft(z0 + h)) - float(fsoft(z0 - h))) / (2 * h)
+    assert g == pytest.approx(num, rel=1e-4)
 
 
 def test_trajectory_fit_bounce_restitution():
@@ -275,15 +325,27 @@ def test_cli_writes_report(tmp_path, capsys):
     case.write_text("[params]\nrestitution = 0.6\n[particles]\nn = 1\n")
     assert cal.calibrate_cli(str(case), str(data), ["e"], str(tmp_path / "out")) == 0
     out = capsys.readouterr().out
-    assert "restitution" in out and "[" in out
-    for f in ("fit.png", "fit.json", "fit.txt"):
-        assert (tmp_path / "out" / f).stat().st_size > 0
     meta, _ = cal.read_table(data)
     assert meta["observable"] == "rebound_wall"
-
+    # The wall model is linear, y = e v: the least-squares estimate and its standard
+    # error are closed forms, e = sum(v y) / sum(v^2), se = sigma / sqrt(sum(v^2)).
+    y_obs = y + 0.002 * np.sin(7 * v)
+    e_hat = float(v @ y_obs / (v @ v))
+    se = 0.002 / float(np.sqrt(v @ v))
     rep = json.loads((tmp_path / "out" / "fit.json").read_text())
+    assert rep["estimate"]["restitution"] == pytest.approx(e_hat, rel=1e-6)
     u = rep["uncertainty"]
     assert u["lower"][0] < E_TRUE < u["upper"][0]
+    assert u["upper"][0] - u["lower"][0] == pytest.approx(2 * 1.959963984540054 * se,
+                                                          rel=0.02)
+    # What is printed is the report that fit.txt holds, with the closed-form numbers.
+    text = (tmp_path / "out" / "fit.txt").read_text()
+    assert text.strip() in out
+    assert f"restitution        = {e_hat:.6g}" in text
+    assert f"[{u['lower'][0]:.6g}, {u['upper'][0]:.6g}]" in text
+    # The figure is a real image.
+    img = matplotlib.image.imread(tmp_path / "out" / "fit.png")
+    assert img.ndim == 3 and min(img.shape[:2]) > 100 and img.std() > 0
 
 
 # ------------------------------------------------------------------ windowed, matched
