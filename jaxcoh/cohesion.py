@@ -24,6 +24,10 @@ The interface (:class:`CohesionLaw`):
   ``v_crit_kappa_exponent``: d ln v_crit / d ln kappa. Calibration's identifiability
   report reads both from the law in use.
 
+Laws: :class:`KosinskiHoffmann` (``cohesion="consistent"``/``"seed_literal"``),
+:class:`ZhouLi` (``criterion="zhou_li"``), :class:`JKR` (``cohesion="jkr"``, energy
+based, docs/physics.md 15) and the base class (``"none"``).
+
 A new law is one new subclass and its tests; :func:`resolve` maps the
 ``Config.cohesion`` / ``Config.criterion`` strings onto the laws.
 """
@@ -201,11 +205,135 @@ class ZhouLi(KosinskiHoffmann):
 
 
 def resolve(config) -> CohesionLaw:
-    """The law that ``config.cohesion`` and ``config.criterion`` select."""
+    """The law that ``config.cohesion`` and ``config.criterion`` select.
+
+    ``cohesion="jkr"`` carries its own (energy) stick decision: it goes with
+    ``criterion="kh_impulse"`` (the default, read as "the law's own criterion") or
+    ``"none"`` (never merge); ``"zhou_li"`` is a force criterion and is refused.
+    """
     merges = config.criterion != "none"
     if config.cohesion == "none":
         return CohesionLaw(v_min=config.v_min, merges=False)
+    if config.cohesion == "jkr":
+        if config.criterion == "zhou_li":
+            from jaxcoh.errors import ConfigError
+
+            raise ConfigError("Config.criterion='zhou_li' does not apply to "
+                              "cohesion='jkr' (its own energy criterion): use "
+                              "'kh_impulse' or 'none'")
+        return JKR(v_min=config.v_min, merges=merges)
     literal = config.cohesion == "seed_literal"
     if config.criterion == "zhou_li":
         return ZhouLi(v_min=config.v_min, merges=True, literal=literal)
     return KosinskiHoffmann(v_min=config.v_min, merges=merges, literal=literal)
+
+
+#: JKR work-loss constant c_W in W_adh = c_W (gamma^5 R*^4 / E*^2)^(1/3), gamma the
+#: surface energy of one surface (work of adhesion w = 2 gamma), the contact breaking
+#: at the fixed-grip JKR instability (see :class:`JKR`): the integral of the tensile
+#: branch in closed form, (2^(2/3) + 12 2^(1/3)) pi^(5/3) / 5 = 22.5163
+#: (= pi^(5/3) (1 + 6 2^(2/3)) / 10 in units of (w^5 R*^4 / E*^2)^(1/3)).
+JKR_WORK_CONSTANT = (2.0 ** (2.0 / 3.0) + 12.0 * 2.0 ** (1.0 / 3.0)) * math.pi ** (
+    5.0 / 3.0) / 5.0
+#: Israelachvili's gamma = A / (24 pi D_c^2).
+GAMMA_FACTOR = 24.0 * math.pi
+
+
+@dataclasses.dataclass(frozen=True)
+class JKR(CohesionLaw):
+    """Energy-based JKR cohesion: stick below the adhesion work, sqrt rebound above it.
+
+    docs/physics.md 15. The surface energy is tied to the Hamaker constant and the
+    contact distance (Israelachvili): gamma = A / (24 pi D_c^2) = kappa / (24 pi), work
+    of adhesion w = 2 gamma, JKR pull-off force F_c = 3 pi gamma R*. The law depends on
+    A and D_c only through kappa = A / D_c^2 (docs/physics.md 12), and
+    v_crit ~ kappa^(5/6).
+
+    **Work lost to adhesion.** JKR (Johnson, Kendall & Roberts, Proc. R. Soc. A 324,
+    1971) in the contact radius a:
+
+        delta(a) = a^2 / R* - sqrt(2 pi w a / E*),
+        F(a)     = 4 E* a^3 / (3 R*) - sqrt(8 pi w E* a^3).
+
+    On approach the contact snaps in at delta = 0 (a^3 = 2 pi w R*^2 / E*, no work:
+    delta is fixed during the jump), is loaded and unloaded reversibly along the
+    curve, and on unloading follows the tensile branch (delta < 0) until it breaks.
+    The kinetic energy lost is the work of the tensile branch,
+
+        W_adh = - integral_{a_f}^{a(delta=0)} F(a) delta'(a) da.
+
+    Break point: the fixed-grip (displacement-controlled) instability
+    d delta / d a = 0, a_f^3 = pi w R*^2 / (8 E*) = a_0^3 / 36 (a_0 the zero-load
+    radius), delta_f = -a_0^2 / (2 6^(1/3) R*), the separation criterion Thornton &
+    Ning (Powder Technol. 99, 154, 1998) use for an impacting sphere: the sphere is
+    not held at fixed load, it keeps moving outwards past the pull-off force -F_c
+    (reached at a_0 / 16^(1/3)) and separates where the adhesive neck can no longer
+    follow the displacement. Scaling a by (w R*^2 / E*)^(1/3) makes the integral a
+    pure number: W_adh = c_W (gamma^5 R*^4 / E*^2)^(1/3) with
+    c_W = (2^(2/3) + 12 2^(1/3)) pi^(5/3) / 5 = 22.516 (the integral is elementary;
+    the fixed-load break, a_0 / 16^(1/3), would give 21.75, and breaking only at
+    a = 0 20.38, so the choice moves v_crit by under 5 %). Then
+    v_crit^2 = 2 W_adh / m*; for a sphere on a flat wall (m* = m, R* = r) this is
+    v_crit = 1.84 [w^5 / (rho^3 E*^2 r^5)]^(1/6), Thornton & Ning's constant with
+    their surface-energy symbol read as the work of adhesion w = 2 gamma.
+
+    **Collision.** A pair at normal approach speed v sticks when (1/2) m* v^2 <= W_adh
+    (margin 0.5 ln(2 W_adh / (m* v^2)) = ln(v_crit / v) >= 0); above, the elastic
+    energy balance leaves (1/2) m* (v^2 - v_crit^2) and the restitution e acts on the
+    whole impact: v+ = e sqrt(v^2 - v_crit^2). The normal impulse relative to the
+    plain restitutive one is the cohesive impulse
+    J_c = e m* (v - sqrt(max(v^2 - v_crit^2, 0))) (= e m* v when stuck), so with the
+    step's v_n+ = -e v_n + J_c / m* the pair separates at e sqrt(v^2 - v_crit^2).
+    Everything is computed in logs (gamma^5 R*^4 / E*^2 ~ 1e-59 for micron TiO2
+    underflows float32) and sqrt(v^2 - v_crit^2) = v sqrt(-expm1(2 ln(v_crit / v)))
+    with the double-where guard, so gradients are finite at and below v_crit.
+    """
+
+    name: ClassVar[str] = "jkr"
+    #: c_W of W_adh = c_W (gamma^5 R*^4 / E*^2)^(1/3).
+    work_constant: ClassVar[float] = JKR_WORK_CONSTANT
+
+    def log_work(self, params: Params, m1, m2, r1, r2):
+        """ln W_adh (J), A > 0 assumed."""
+        log_gamma = log_kappa(params) - math.log(GAMMA_FACTOR)
+        r_eff = reduced(r1, r2)
+        return (math.log(self.work_constant)
+                + (5.0 * log_gamma + 4.0 * jnp.log(r_eff)
+                   - 2.0 * jnp.log(params.effective_modulus)) / 3.0)
+
+    def log_critical_velocity(self, params: Params, m1, m2, r1, r2):
+        """ln v_crit = 0.5 ln(2 W_adh / m*) (A > 0 assumed)."""
+        return 0.5 * (math.log(2.0) + self.log_work(params, m1, m2, r1, r2)
+                      - jnp.log(reduced(m1, m2)))
+
+    def _margin(self, params: Params, m1, m2, r1, r2, v_n):
+        v = jnp.maximum(v_n, self.v_min)
+        return self.log_critical_velocity(params, m1, m2, r1, r2) - jnp.log(v)
+
+    def rebound_factor(self, params: Params, m1, m2, r1, r2, v_n):
+        """sqrt(max(1 - (v_crit / v)^2, 0)): v+ = e v_n * this (0 when stuck)."""
+        has, safe = _with_safe_hamaker(params)
+        v = jnp.maximum(v_n, self.v_min)
+        log_ratio = self.log_critical_velocity(safe, m1, m2, r1, r2) - jnp.log(v)
+        log_ratio = jnp.where(has, log_ratio, -jnp.inf)
+        frac = -jnp.expm1(2.0 * log_ratio)  # 1 - (v_crit / v)^2
+        ok = frac > 0
+        return jnp.where(ok, jnp.sqrt(jnp.where(ok, frac, 1.0)), 0.0)
+
+    def _impulse(self, params: Params, m1, m2, r1, r2, v_n, e):
+        factor = self.rebound_factor(params, m1, m2, r1, r2, v_n)
+        return e * reduced(m1, m2) * v_n * (1.0 - factor)
+
+    def cohesive_impulse(self, params: Params, m1, m2, r1, r2, v_n):
+        """J_c = e m* (v - sqrt(max(v^2 - v_crit^2, 0))) (N s), e = restitution."""
+        return self._impulse(params, m1, m2, r1, r2, v_n, params.restitution)
+
+    def applied_impulse(self, params: Params, m1, m2, r1, r2, v_n, e, j_c):
+        """e m* (v - sqrt(max(v^2 - v_crit^2, 0))) with the step's e (<= e m* v)."""
+        return self._impulse(params, m1, m2, r1, r2, v_n, e)
+
+    def critical_velocity(self, params: Params, m1, m2, r1, r2):
+        """v_crit = sqrt(2 W_adh / m*) (m/s; 0 when A <= 0)."""
+        has, safe = _with_safe_hamaker(params)
+        return jnp.where(has, jnp.exp(self.log_critical_velocity(safe, m1, m2, r1, r2)),
+                         0.0)

@@ -12,7 +12,7 @@ from collections.abc import Callable
 from jaxcoh.errors import ConfigError
 
 DRAG_LAWS = ("schiller_naumann", "stokes", "none")
-COHESION_LAWS = ("consistent", "seed_literal", "none")
+COHESION_LAWS = ("consistent", "seed_literal", "jkr", "none")
 CRITERIA = ("kh_impulse", "zhou_li", "none")
 FRICTION_LOADS = ("seed", "net")
 
@@ -37,11 +37,15 @@ class Config:
       capacity: number of particle slots (fixed; agglomerates free slots by masking).
       drag: ``"schiller_naumann"`` (default), ``"stokes"`` (the paper) or ``"none"``.
       cohesion: cohesive impulse J_c: ``"consistent"`` (PHYSICS.md 4.2, default),
-        ``"seed_literal"`` (the paper's 0.238 form) or ``"none"``.
+        ``"seed_literal"`` (the paper's 0.238 form), ``"jkr"`` (energy-based JKR law:
+        stick when (1/2) m* v_n^2 <= W_adh, else v+ = e sqrt(v_n^2 - v_crit^2),
+        docs/physics.md 15) or ``"none"``.
       criterion: agglomeration test: ``"kh_impulse"`` (J_c >= e m* v_n, default),
         ``"zhou_li"`` (beta > 1, PHYSICS.md 5) or ``"none"`` (never merge).
       merge: merge sticking pairs into one agglomerate slot. With ``False`` a sticking
         pair is made perfectly inelastic in the normal direction instead.
+      wall_cohesion: apply the cohesion law at walls too (sphere on a flat wall:
+        m* = m, R* = r).
       friction_load: Coulomb bound with cohesion: ``"seed"`` uses the compressive load
         (1+e) m* v_n + J_c (the paper's S4-S7), ``"net"`` uses (1+e) m* v_n - J_c.
       flow: optional fluid velocity field ``u(x, t) -> (dim,)`` written in JAX (m/s),
@@ -83,6 +87,7 @@ class Config:
     cohesion: str = "consistent"
     criterion: str = "kh_impulse"
     merge: bool = True
+    wall_cohesion: bool = False
     friction_load: str = "seed"
     flow: Callable | None = None
     faxen: bool = True
