@@ -7,7 +7,7 @@ Subcommands::
     jaxcoh plot RUN [--out DIR]              figures and GIF of a saved run
     jaxcoh export RUN --vtk|--xyz [--out P]  ParaView (.vtp + .pvd) / OVITO (.xyz)
     jaxcoh scenarios                         list the built-in cases
-    jaxcoh calibrate CASE.toml DATA.csv --fit e,hamaker,contact_distance
+    jaxcoh calibrate CASE.toml DATA.csv --fit e,kappa [--law jkr] [--method lm]
 
 Bad input (a misspelt field, a value out of range, overlapping particles, a missing
 file...) prints one line ``jaxcoh: error: ...`` and exits with status 2, no
@@ -82,6 +82,10 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--fit", default="restitution,hamaker,contact_distance",
                    help="comma-separated parameters to fit (e = restitution)")
     c.add_argument("--out", default="calibration_out", help="output directory")
+    c.add_argument("--law", default=None, help="cohesion law of the model (replaces "
+                   "the case's cohesion): consistent, seed_literal, jkr or none")
+    c.add_argument("--method", default=None, help="lm (default: Levenberg-Marquardt), "
+                   "adam or lbfgs")
     return p
 
 
@@ -246,7 +250,8 @@ def _cmd_calibrate(args) -> int:
     fit = [name.strip() for name in args.fit.split(",") if name.strip()]
     if not fit:
         raise ConfigError(f"--fit={args.fit!r}: name at least one parameter")
-    result = fn(args.case, args.data, fit, args.out)
+    extra = {k: v for k, v in (("law", args.law), ("method", args.method)) if v}
+    result = fn(args.case, args.data, fit, args.out, **extra)
     return int(result) if isinstance(result, int) else 0
 
 

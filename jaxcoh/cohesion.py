@@ -21,8 +21,9 @@ The interface (:class:`CohesionLaw`):
   which the pair sticks (arrays; jit-able);
 * ``kappa_exponents``: how the Hamaker constant A and the contact distance D_c enter
   (every law here depends on them only through kappa = A / D_c^2), and
-  ``v_crit_kappa_exponent``: d ln v_crit / d ln kappa. Calibration's identifiability
-  report reads both from the law in use.
+  ``v_crit_kappa_exponent``: d ln v_crit / d ln kappa, ``v_crit_modulus_exponent``:
+  d ln v_crit / d ln E*. Calibration's identifiability report reads them from the law
+  in use.
 
 Laws: :class:`KosinskiHoffmann` (``cohesion="consistent"``/``"seed_literal"``),
 :class:`ZhouLi` (``criterion="zhou_li"``), :class:`JKR` (``cohesion="jkr"``, energy
@@ -91,6 +92,8 @@ class CohesionLaw:
     kappa_exponents: ClassVar[dict] = {"hamaker": 1.0, "contact_distance": -2.0}
     #: d ln v_crit / d ln kappa.
     v_crit_kappa_exponent: ClassVar[float] = 5.0 / 6.0
+    #: d ln v_crit / d ln E* (J_c ~ E*^(-2/5) for the impulse laws).
+    v_crit_modulus_exponent: ClassVar[float] = -1.0 / 3.0
 
     def cohesive_impulse(self, params: Params, m1, m2, r1, r2, v_n):
         """J_c (N s) of pairs at approach speed v_n."""
@@ -290,6 +293,9 @@ class JKR(CohesionLaw):
     """
 
     name: ClassVar[str] = "jkr"
+    #: v_crit ~ (gamma^5 / E*^2)^(1/6): kappa^(5/6) E*^(-1/3).
+    v_crit_kappa_exponent: ClassVar[float] = 5.0 / 6.0
+    v_crit_modulus_exponent: ClassVar[float] = -1.0 / 3.0
     #: c_W of W_adh = c_W (gamma^5 R*^4 / E*^2)^(1/3).
     work_constant: ClassVar[float] = JKR_WORK_CONSTANT
 
