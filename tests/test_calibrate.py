@@ -64,10 +64,13 @@ def test_rebound_is_the_closed_form(truth, pair_problem):
 
 
 def test_noise_free_recovery_from_30_percent_off(truth, pair_problem):
+    """Levenberg-Marquardt (optimistix, the default): converged means its tolerances."""
     start = truth.replace(restitution=jnp.asarray(0.7 * E_TRUE),
                           hamaker=1.3 * truth.hamaker)
-    res = cal.fit(pair_problem, start, ["e", "kappa"], optimizer="lbfgs",
-                  max_steps=60, n_starts=2, spread=0.1)
+    res = cal.fit(pair_problem, start, ["e", "kappa"], max_steps=60, n_starts=2,
+                  spread=0.1)
+    assert res.method == "lm" and res.result == ["successful", "successful"]
+    assert "tolerances met (rtol 1e-08, atol 1e-10" in res.report()
     assert abs(res.estimate["restitution"] / E_TRUE - 1) < 0.005
     kappa = float(truth.cohesion_strength)
     assert abs(res.estimate["cohesion_strength"] / kappa - 1) < 0.005
@@ -353,3 +356,21 @@ def test_windowed_matched_velocity_through_a_merge_mismatch():
     assert abs(e_fit / 0.9 - 1) < 0.005
     assert abs(k_fit / float(truth.cohesion_strength) - 1) < 0.005
     assert int(np.sum(np.asarray(pr.mask(par.to_params(jnp.asarray(z), truth))))) == 14
+
+
+def test_bad_model_status_is_a_typed_error():
+    """A fit whose model leaves the box raises SimulationError (never silently); trial
+    points with a bad status are rejected by the solver."""
+    x = np.linspace(1.0, 2.0, 5)
+
+    def evaluate(p):
+        bad = p.restitution > 0.75
+        return p.restitution * jnp.asarray(x), jnp.where(
+            bad, int(jc.errors.Status.OUTSIDE_BOX), 0).astype(jnp.int32)
+
+    pr = cal.Problem(cal.Model(evaluate), x, 0.83 * x, None)
+    p0 = jc.Params.tio2(2)
+    with pytest.raises(jc.errors.SimulationError, match="OUTSIDE_BOX"):
+        cal.fit(pr, p0.replace(restitution=jnp.asarray(0.8)), ["e"])
+    res = cal.fit(pr, p0.replace(restitution=jnp.asarray(0.6)), ["e"], max_steps=30)
+    assert res.estimate["restitution"] <= 0.75 and res.status == 0

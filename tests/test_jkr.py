@@ -68,7 +68,7 @@ class Reference:
         return -float(np.sum(0.5 * (f[1:] + f[:-1]) * np.diff(d)))
 
     def separation_speed(self, v0, steps_per_contact=3000):
-        """Outgoing elastic-adhesive speed for impact speeds v0 (0 where the pair sticks)."""
+        """Outgoing elastic-adhesive speed at impact speeds v0 (0 where the pair sticks)."""
         v0 = np.atleast_1d(np.asarray(v0, float))
         # Hertz contact time at the slowest impact sets the step.
         t_c = 2.868 * (self.m**2 / (self.r * self.e**2 * v0.min())) ** 0.2
@@ -200,7 +200,7 @@ def test_float32_finite_and_matches_float64(truth):
     v64 = vc * np.array([0.3, 0.99, 1.01, 1.2, 2.0, 10.0, 100.0])
     out = {}
     for dt in (np.float32, np.float64):
-        p = jax.tree.map(lambda a: jnp.asarray(a, dt), truth)
+        p = jax.tree.map(lambda a, dt=dt: jnp.asarray(a, dt), truth)
         m = jnp.asarray(q["m"], dt)
         r = jnp.asarray(RADIUS, dt)
         v = jnp.asarray(v64, dt)
@@ -213,3 +213,50 @@ def test_float32_finite_and_matches_float64(truth):
         out[dt] = np.concatenate([np.asarray(a, np.float64) for a in vals])
     np.testing.assert_allclose(out[np.float32], out[np.float64], rtol=2e-5,
                                atol=2e-5 * vc)
+
+
+# ------------------------------------------------------------------ full steps
+def test_full_step_sticks_below_and_rebounds_above_v_crit(truth):
+    """Head-on pairs in the engine (``cohesion="jkr"``, merging on): 0.5 and 0.99 v_crit
+    merge, 1.01 v_crit and faster rebound at e sqrt(v^2 - v_crit^2)."""
+    from jaxcoh import calibrate as cal
+
+    q = pair_quantities(truth)
+    vc = float(cohesion.JKR().critical_velocity(truth, q["m"], q["m"], RADIUS, RADIUS))
+    f = np.array([0.5, 0.99, 1.01, 1.2, 2.0, 5.0])
+    cfg, states, n_steps = cal.rebound_setup("pair", f * vc, RADIUS, cohesion="jkr",
+                                             criterion="kh_impulse")
+    assert cfg.merge and isinstance(cohesion.resolve(cfg), cohesion.JKR)
+    run = cal.model_run(cfg, states, n_steps, batched=True, prepare=cal.rebound_params)
+    s, tot, _, status = jax.jit(run)(truth)
+    assert int(status) == 0
+    np.testing.assert_array_equal(np.asarray(tot.pair_collisions), 1)
+    np.testing.assert_array_equal(np.asarray(tot.merges), [1, 1, 0, 0, 0, 0])
+    rel = np.asarray(s.velocity[:, 1, 0] - s.velocity[:, 0, 0])[2:]
+    v = f[2:] * vc
+    np.testing.assert_allclose(rel, E_TRUE * np.sqrt(v**2 - vc**2), rtol=1e-6)
+
+
+def test_fit_e_kappa_to_the_integrated_curve_recovers_v_crit(truth, ref):
+    """Rebounds from the NumPy JKR integration (e applied to its outgoing speed): a
+    Levenberg-Marquardt fit of e and kappa with the engine's JKR law from 30 % off
+    recovers the reference's sticking speed within 5 %, and e."""
+    from jaxcoh import calibrate as cal
+
+    q = pair_quantities(truth)
+    vc_law = float(cohesion.JKR().critical_velocity(truth, q["m"], q["m"], RADIUS,
+                                                    RADIUS))
+    vc_ref, _ = ref.critical_speed(0.5 * vc_law, 2.0 * vc_law)
+    v = vc_ref * np.geomspace(1.05, 8.0, 10)
+    data = E_TRUE * ref.separation_speed(v)
+    pr = cal.rebound_problem("pair", v, data, RADIUS, cohesion="jkr")
+    start = truth.replace(restitution=jnp.asarray(0.6), hamaker=1.3 * truth.hamaker)
+    res = cal.fit(pr, start, ["e", "kappa"], n_starts=2)
+    assert res.converged[res.best] and res.result[res.best] == "successful"
+    p = res.params
+    vc_fit = float(cohesion.JKR().critical_velocity(p, q["m"], q["m"], RADIUS, RADIUS))
+    assert vc_fit == pytest.approx(vc_ref, rel=0.05)
+    assert res.estimate["restitution"] == pytest.approx(E_TRUE, rel=0.01)
+    # The ridge report reads the law's scalings: A and D_c only through A/D_c^2.
+    u = cal.uncertainty(pr, p, ["e", "hamaker", "contact_distance"])
+    assert "A/D_c^2" in u.report() and "jkr law" in u.report()

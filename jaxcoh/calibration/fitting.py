@@ -222,6 +222,34 @@ def _residual_fn(problem, par, params):
     return fn
 
 
+def _jacobian_fn(fn):
+    """``fn`` with the forward-mode Jacobian computed with the residuals (one pass:
+    the p tangents pushed through the model together, ``jax.jacfwd``) and a custom
+    JVP ``J dz``. The solver's linearisation is then a matrix product, so the model
+    (rollout) appears once in the compiled solve instead of once per linearisation,
+    materialisation and final Jacobian."""
+    def with_jac(z):
+        def g(y):
+            r, status = fn(y, None)
+            return r, (r, status)
+
+        jac, (r, status) = jax.jacfwd(g, has_aux=True)(z)
+        return r, status, jac
+
+    @jax.custom_jvp
+    def core(z):
+        r, status, _ = with_jac(z)
+        return r, status
+
+    @core.defjvp
+    def core_jvp(primals, tangents):
+        (z,), (dz,) = primals, tangents
+        r, status, jac = with_jac(z)
+        return (r, status), (jac @ dz, np.zeros(jnp.shape(status), jax.dtypes.float0))
+
+    return lambda z, args: core(z)
+
+
 def _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian=True):
     """optimistix LM driven step by step (as ``optimistix.least_squares`` does), so
     that the loss history and the status of every accepted point are kept.
@@ -275,7 +303,7 @@ def _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian=True):
 
 
 def _lm(problem, par, params, max_steps, rtol, atol, with_jacobian):
-    fn = _residual_fn(problem, par, params)
+    fn = _jacobian_fn(_residual_fn(problem, par, params))
     return lambda z: _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian)
 
 
@@ -324,8 +352,8 @@ def _optax(problem, par, params, method, max_steps, learning_rate, tol, gtol, rt
         converged = done & jnp.isfinite(val)
         code = jnp.asarray(optx.RESULTS.successful._value)
         if polish:  # LM from the optax end: its tolerances decide convergence
-            z, val, _, _, converged, code, st2, jac, r = _lm_loop(fn, z, polish, 1e-8,
-                                                                  atol)
+            z, val, _, _, converged, code, st2, jac, r = _lm_loop(
+                _jacobian_fn(fn), z, polish, 1e-8, atol)
             st = st | st2
         else:
             r, _ = fn(z, None)

@@ -75,10 +75,20 @@ def check_status(status, what: str):
 
 
 class Model:
-    """A problem's model: ``model(params) -> values``; ``model.evaluate`` adds status."""
+    """A problem's model: ``model(params) -> values``; ``model.evaluate`` adds status.
+
+    Called on concrete parameters it runs one compiled program (XLA options
+    :data:`FAST_COMPILE`); inside a trace (a fit's solve, ``jacfwd``) it is traced
+    into the caller's program, which is compiled once there.
+    """
 
     def __init__(self, evaluate: Callable):
-        self.evaluate = evaluate
+        self.raw = evaluate
+        self._compiled = _jit(evaluate)
+
+    def evaluate(self, params):
+        traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(params))
+        return self.raw(params) if traced else self._compiled(params)
 
     def __call__(self, params):
         return self.evaluate(params)[0]
@@ -283,7 +293,7 @@ def trajectory_problem(config: Config, params: Params, state: ParticleState, tim
             series, t_obs)
         return out, status
 
-    return Problem(Model(_jit(evaluate)), times, values, _as_sigma(sigma, values),
+    return Problem(Model(evaluate), times, values, _as_sigma(sigma, values),
                    name, "time (s)", "position (m)", law=cohesion.resolve(config))
 
 
@@ -373,7 +383,7 @@ def rebound_problem(kind: str, impact_speed, rebound_speed, radius: float, sigma
 
     y = np.asarray(rebound_speed, float)
     law = _resolve(config)
-    return Problem(Model(_jit(evaluate)), np.asarray(impact_speed, float), y,
+    return Problem(Model(evaluate), np.asarray(impact_speed, float), y,
                    _as_sigma(sigma, y), name or f"rebound_{kind}",
                    "impact speed (m/s)", "rebound speed (m/s)", law=law)
 
@@ -419,7 +429,7 @@ def agglomeration_problem(config: Config, params: Params, state: ParticleState, 
         series = jnp.concatenate([jnp.zeros((1,), soft.dtype), soft])
         return jnp.interp(jnp.asarray(times), grid, series), status
 
-    return Problem(Model(_jit(evaluate)), times, counts, _as_sigma(sigma, counts),
+    return Problem(Model(evaluate), times, counts, _as_sigma(sigma, counts),
                    name, "time (s)", "accumulated merges (-)", law=_resolve(config))
 
 
@@ -517,7 +527,6 @@ def windowed_problem(config: Config, params: Params, starts: ParticleState,
     run = model_run(config, starts, window_steps, batched=True, nbrs=nbrs,
                     checkpoint=True)
 
-    @_jit
     def outputs(p):
         s, tot, _, status = run(p)
         val, m = obs(s, tot)
@@ -529,8 +538,7 @@ def windowed_problem(config: Config, params: Params, starts: ParticleState,
 
     mask = None
     if observable == "velocity_matched":
-        def mask(p):
-            return outputs(p)[1]
+        mask = Model(lambda p: (outputs(p)[1], outputs(p)[2]))
 
     y = np.ravel(np.asarray(observed, float))
     x = np.asarray(times, float) if times is not None else np.arange(k, dtype=float)
