@@ -130,7 +130,7 @@ def main(argv=None) -> int:
         sys.path.insert(0, str(CAL))
         import make_data
 
-        make_data.main()
+        make_data.main(["rebound_pair_jkr.csv"])
     only = {s for s in args.only.split(",") if s}
     todo = [c for c in cases() if not only or c[0] in only]
     if only and len(todo) != len(only):

@@ -51,16 +51,25 @@ def rebound(kind, speeds, sigma, seed, name, cohesion="consistent"):
                            meta=dict(radius=RADIUS), comment=comment)
 
 
-def main():
-    v = np.geomspace(0.25, 2.5, 12)
-    for path in (rebound("pair", v, 0.01, 1, "rebound_pair.csv"),
-                 rebound("pair", v, 0.0, 0, "rebound_pair_exact.csv"),
-                 rebound("wall", np.geomspace(0.25, 2.5, 8), 0.01, 2,
-                         "rebound_wall.csv"),
-                 rebound("pair", np.geomspace(0.045, 0.5, 12), 0.002, 3,
-                         "rebound_pair_jkr.csv", cohesion="jkr")):
-        print("wrote", path)
+TABLES = {
+    "rebound_pair.csv": lambda: rebound("pair", np.geomspace(0.25, 2.5, 12), 0.01, 1,
+                                        "rebound_pair.csv"),
+    "rebound_pair_exact.csv": lambda: rebound("pair", np.geomspace(0.25, 2.5, 12), 0.0,
+                                              0, "rebound_pair_exact.csv"),
+    "rebound_wall.csv": lambda: rebound("wall", np.geomspace(0.25, 2.5, 8), 0.01, 2,
+                                        "rebound_wall.csv"),
+    "rebound_pair_jkr.csv": lambda: rebound("pair", np.geomspace(0.045, 0.5, 12), 0.002,
+                                            3, "rebound_pair_jkr.csv", cohesion="jkr"),
+}
+
+
+def main(names=None):
+    """Write the tables ``names`` (default: all), e.g. ``rebound_pair_jkr.csv``."""
+    for name in names or TABLES:
+        print("wrote", TABLES[name]())
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main(sys.argv[1:])
