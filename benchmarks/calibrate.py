@@ -11,7 +11,9 @@ heights over 3.5 s, 3500 steps of 1 ms, e alone; the issue's slow example).
 
 Per case: ``wall_s`` (building the problem and the whole fit, compile included, as a
 user waits for it), ``compile_s`` (of that: JAX tracing + XLA compilation, from
-``jax.monitoring`` duration events), ``iterations`` (of the best start), ``converged``
+``jax.monitoring`` duration events), ``cpu_s`` (process CPU time over the same span:
+on a shared machine wall time grows with the load), ``iterations`` (of the best
+start), ``converged``
 (the solver's tolerances met), the estimate and its error against the known truth.
 """
 
@@ -19,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -86,27 +89,28 @@ def height_case(n_obs=350, duration=3.5, dt=1e-3, e_true=0.83, starts=1):
 def cases():
     return [
         table_case("rebound_pair", "rebound_pair.csv", ["e", "kappa"]),
-        table_case("rebound_pair_exact", "rebound_pair_exact.csv", ["e", "kappa"]),
-        table_case("rebound_pair_ridge", "rebound_pair.csv",
-                   ["e", "hamaker", "contact_distance"]),
-        table_case("rebound_wall", "rebound_wall.csv", ["e"]),
+        height_case(),
         table_case("rebound_pair_jkr_curve_jkr_law", "rebound_pair_jkr.csv",
                    ["e", "kappa"], law="jkr"),
         table_case("rebound_pair_jkr_curve_kh_law", "rebound_pair_jkr.csv",
                    ["e", "kappa"], law="consistent"),
-        height_case(),
+        table_case("rebound_wall", "rebound_wall.csv", ["e"]),
+        table_case("rebound_pair_ridge", "rebound_pair.csv",
+                   ["e", "hamaker", "contact_distance"]),
+        table_case("rebound_pair_exact", "rebound_pair_exact.csv", ["e", "kappa"]),
     ]
 
 
 def measure(name, run, n_data, law):
     _COMPILE["s"] = 0.0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     pr, res = run()
-    wall = time.perf_counter() - t0
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
     k = res.best
     out = dict(name=name, law=law, n_params=int(res.parametrization.size),
                n_data=n_data, wall_s=round(wall, 2),
                compile_s=round(_COMPILE["s"], 2), run_s=round(wall - _COMPILE["s"], 2),
+               cpu_s=round(cpu, 2), load_average=list(os.getloadavg()),
                iterations=int(res.n_iter[k]), converged=bool(res.converged[k]),
                result=res.result[k] if res.result else None,
                starts=len(res.losses), loss=res.loss, estimate=res.estimate,
@@ -136,10 +140,14 @@ def main(argv=None) -> int:
     if only and len(todo) != len(only):
         known = [c[0] for c in cases()]
         raise SystemExit(f"--only={args.only!r}: known cases {known}")
-    out = dict(cases=[measure(*c) for c in todo], device=jax.devices()[0].platform,
-               note="CPU shared with other jobs; wall_s includes compilation")
+    out = dict(cases=[], device=jax.devices()[0].platform, cpu_count=os.cpu_count(),
+               note="wall_s includes compilation; cpu_s is the process CPU time (all "
+               "threads) over the same span: on a CPU shared with other jobs wall_s "
+               "grows with the load, cpu_s much less")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=1))
+    for c in todo:  # written after every case, so a partial run keeps its results
+        out["cases"].append(measure(*c))
+        Path(args.out).write_text(json.dumps(out, indent=1))
     if args.json:
         print(json.dumps(out, indent=1))
     return 0
