@@ -7,7 +7,7 @@ Subcommands::
     jaxcoh plot RUN [--out DIR]              figures and GIF of a saved run
     jaxcoh export RUN --vtk|--xyz [--out P]  ParaView (.vtp + .pvd) / OVITO (.xyz)
     jaxcoh scenarios                         list the built-in cases
-    jaxcoh calibrate CASE.toml DATA.csv --fit e,hamaker,contact_distance
+    jaxcoh calibrate CASE.toml DATA.csv --fit e,kappa [--law jkr] [--method lm]
 
 Bad input (a misspelt field, a value out of range, overlapping particles, a missing
 file, a bad cell of a data table, a bad argument...) prints one line
@@ -85,6 +85,10 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--fit", default="restitution,hamaker,contact_distance",
                    help="comma-separated parameters to fit (e = restitution)")
     c.add_argument("--out", default="calibration_out", help="output directory")
+    c.add_argument("--law", default=None, help="cohesion law of the model (replaces "
+                   "the case's cohesion): consistent, seed_literal, jkr or none")
+    c.add_argument("--method", default=None, help="lm (default: Levenberg-Marquardt), "
+                   "adam or lbfgs")
     return p
 
 
@@ -274,6 +278,13 @@ def _cmd_calibrate(args) -> int:
 
     # Every input first (case, table, names), then JAX and the fit.
     fit = tables.check_fit_names(args.fit)
+    from jaxcoh.config import COHESION_LAWS
+
+    if args.law is not None and args.law not in COHESION_LAWS:
+        raise ConfigError(f"--law={args.law!r}: must be one of {COHESION_LAWS}")
+    if args.method is not None and args.method not in ("lm", "adam", "lbfgs"):
+        raise ConfigError(f"--method={args.method!r}: must be one of "
+                          "('lm', 'adam', 'lbfgs')")
     _out_dir(args.out)
     case = scenarios.load_case(args.case)
     prepared = scenarios.prepare(case)
@@ -291,7 +302,8 @@ def _cmd_calibrate(args) -> int:
     if fn is None:
         raise ConfigError("jaxcoh.calibrate has no calibrate_cli(case_path, data_path, "
                           "fit, out)")
-    result = fn(args.case, args.data, fit, args.out)
+    extra = {k: v for k, v in (("law", args.law), ("method", args.method)) if v}
+    result = fn(args.case, args.data, fit, args.out, **extra)
     return int(result) if isinstance(result, int) else 0
 
 
