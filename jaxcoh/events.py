@@ -129,7 +129,7 @@ def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, 
     normal = response.wall_normal(which, dim, b.x.dtype)
     t = jnp.where(accept, t_wall, b.tp)
     pos, vel = path.at(rows, jnp.maximum(t - b.tp, 0.0))
-    j, new_v, new_w, new_acc, resting = response.wall(
+    j, new_v, new_w, new_acc, resting, j_c = response.wall(
         wall_law, params, normal, vel, b.w, b.mass, b.radius, b.acc, b.v_rest)
     j = jnp.where(accept[:, None], j, 0.0)
     a = accept[:, None]
@@ -140,6 +140,7 @@ def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, 
         wall_collisions=tally.wall_collisions + _count(accept),
         wall_resting=tally.wall_resting + _count(accept & resting),
         wall_impulse=tally.wall_impulse + jnp.sum(j, axis=0),
+        cohesive=tally.cohesive + jnp.where(accept, j_c, 0.0),
     )
     return b, tally
 

@@ -115,25 +115,30 @@ def wall(law: cohesion.CohesionLaw | None, params, normal, vel, w, mass, radius,
     With a cohesion ``law`` (``Config.wall_cohesion``) the wall is a sphere of
     :data:`WALL_SCALE` times the body's mass and radius (m* = m, R* = r); a body
     the law sticks loses its normal velocity (J_c caps at e m v_n) and rests there.
-    Returns (impulse on the body, new velocity, new spin, new acceleration, resting).
+    Returns (impulse on the body, new velocity, new spin, new acceleration, resting,
+    the law's cohesive impulse J_c).
     """
     v_n = jnp.maximum(_dot(normal, vel), 0.0)
     resting = v_n <= v_rest
     e = jnp.where(resting, 0.0, params.restitution)
     applied = jnp.zeros_like(v_n)
+    j_c = jnp.zeros_like(v_n)
+    stuck = jnp.zeros_like(resting)
     if law is not None:
         mw, rw = mass * WALL_SCALE, radius * WALL_SCALE
         j_c = law.cohesive_impulse(params, mass, mw, radius, rw, v_n)
         applied = law.applied_impulse(params, mass, mw, radius, rw, v_n, e, j_c)
-        margin = law.stick_margin(params, mass, mw, radius, rw, v_n)
-        applied = jnp.where(law.sticks(margin), e * mass * v_n, applied)
+        stuck = law.sticks(law.stick_margin(params, mass, mw, radius, rw, v_n))
+        applied = jnp.where(stuck, e * mass * v_n, applied)
     g_c = vel + radius[:, None] * contact.cross_wn(w, normal)
     j = contact.impulse(normal, g_c, v_n, mass, e, params.friction, applied)
     new_v = vel + j / mass[:, None]
+    # A stuck body keeps no normal velocity (exactly: no zero-time events follow).
+    new_v = new_v - jnp.where(stuck, _dot(normal, new_v), 0.0)[:, None] * normal
     new_w = w + (radius / contact.inertia(mass, radius))[:, None] * contact.cross_nj(
         normal, j)
-    # A resting contact carries the acceleration that presses the body on.
+    # A resting or stuck contact carries the acceleration that presses the body on.
     acc_n = _dot(normal, acc)
-    carry = (resting & (acc_n > 0))[:, None]
+    carry = ((resting | stuck) & (acc_n > 0))[:, None]
     new_acc = jnp.where(carry, acc - acc_n[:, None] * normal, acc)
-    return j, new_v, new_w, new_acc, resting
+    return j, new_v, new_w, new_acc, resting, j_c

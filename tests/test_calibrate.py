@@ -390,7 +390,11 @@ def test_windowed_matched_velocity_through_a_merge_mismatch():
     model = run(off)
     assert np.asarray(model.n_primary).tolist() == [2, 0, 1, 1, 1, 1, 2, 0]  # A stuck
 
-    np.testing.assert_array_equal(np.asarray(pr.residuals(truth)), 0.0)
+    # At the truth the data are the model: zero up to the round-off between the two
+    # compiled programs (the problem's batched one and `run`), as for `plain` below.
+    res0 = np.asarray(pr.residuals(truth)).reshape(8, 2)
+    v_scale = np.abs(np.asarray(ends.velocity[0]) / pr.scale.reshape(8, 2)).max()
+    np.testing.assert_allclose(res0, 0.0, rtol=0, atol=1e-12 * v_scale)
     res = np.asarray(pr.residuals(off)).reshape(8, 2)
     mask = np.asarray(pr.mask(off)).reshape(8, 2)[:, 0]
     assert mask.tolist() == [False, False, True, True, True, True, True, False]

@@ -191,10 +191,10 @@ def test_pile_settles_and_stays():
         ke.append(float(kinetic_energy(s)))
         assert float(tot.max_overlap) < 2e-3
     x = np.asarray(s.position)
-    # The end-of-step projection corrects overlaps beyond Config.overlap_tolerance
-    # (relative; walls included) and leaves smaller ones: the bottom spheres, pressed
-    # by the pile's pair overlaps (~0.15 %), sit up to ~1e-9 r into the floor.
-    assert np.all(x[:, 1] >= r * (1 - cfg.overlap_tolerance))
+    # Walls are immovable: the end-of-step projection puts every centre at least r
+    # from every wall, exactly (pair overlaps below the tolerance are left alone).
+    assert np.all(x[:, 1] >= r * (1 - 1e-9))
+    assert np.all(x[:, 0] >= r * (1 - 1e-9)) and np.all(x[:, 0] <= 0.13 - r * (1 - 1e-9))
     assert np.abs(x - y0).max() < 1e-3 * r  # the pile has not moved (nor sunk)
     pe = float(np.sum(np.asarray(s.mass) * 9.81 * x[:, 1]))
     assert max(ke) < 1e-3 * pe  # residual motion is tiny compared to the pile's weight
