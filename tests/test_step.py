@@ -169,10 +169,10 @@ def test_stack_rests_without_sinking(depth):
     assert int(tot.status) == 0
 
 
-def test_pile_settles_and_stays():
-    """12 spheres dropped into a 2-D bin settle under gravity (e = 0.5) and stay for
-    1e4 steps: heights do not sink (no pair overlap beyond 0.2 %, no wall overlap
-    beyond the overlap tolerance)."""
+@pytest.fixture(scope="module")
+def pile():
+    """12 spheres dropped into a 2-D bin (e = 0.5) settle for 2000 steps, then rest
+    for 5 x 2000 more; the state after settling and the end of every rest chunk."""
     n, r = 12, 0.01
     cfg = jc.Config(dim=2, box=(0.13, 0.5), dt=1e-3, capacity=n, drag="none",
                     cohesion="none", criterion="none")
@@ -184,22 +184,50 @@ def test_pile_settles_and_stays():
     lst = jc.allocate(cfg, st)
     f = compiled_rollout(cfg, 2000)
     s, _, _ = f(p, st, lst)
-    y0 = np.asarray(s.position)
-    ke = []
+    settled = s
+    ends = []
     for _ in range(5):
         s, tot, _ = f(p, s, lst)
-        ke.append(float(kinetic_energy(s)))
+        ends.append((s, tot))
+    return cfg, r, settled, ends
+
+
+def test_pile_settles_and_stays(pile):
+    """The settled pile stays for 1e4 steps: heights do not sink (no pair overlap
+    beyond 0.2 %, no wall overlap beyond the overlap tolerance)."""
+    cfg, r, settled, ends = pile
+    n = cfg.capacity
+    y0 = np.asarray(settled.position)
+    for _, tot in ends:
         assert float(tot.max_overlap) < 2e-3
+    s = ends[-1][0]
     x = np.asarray(s.position)
     # The end-of-step projection corrects overlaps beyond Config.overlap_tolerance
     # (relative; walls included) and leaves smaller ones: the bottom spheres, pressed
     # by the pile's pair overlaps (~0.15 %), sit up to ~1e-9 r into the floor.
     assert np.all(x[:, 1] >= r * (1 - cfg.overlap_tolerance))
     assert np.abs(x - y0).max() < 1e-3 * r  # the pile has not moved (nor sunk)
-    pe = float(np.sum(np.asarray(s.mass) * 9.81 * x[:, 1]))
-    assert max(ke) < 1e-3 * pe  # residual motion is tiny compared to the pile's weight
     d = np.linalg.norm(x[:, None] - x[None], axis=-1) + np.eye(n)
     assert d.min() > 2 * r * (1 - 2e-3)
+
+
+@pytest.mark.xfail(strict=True, reason=(
+    "resting-contact chatter: a settled 12-sphere pile (e = 0.5, f = 0.3, dt = 1 ms) "
+    "keeps speeds of max 1.7e-2 m/s (1.7 g dt), rms 1.0e-2 m/s, and contact-point spin "
+    "speeds r|w| up to 2.1e-2 m/s at the end of every 2000-step rest chunk, while the "
+    "pile does not move (< 1e-3 r): the bound is 1e-2 g dt = 1e-4 m/s"))
+def test_pile_at_rest_has_no_chatter(pile):
+    """A pile at rest is at rest: the contacts carry the weight, so no sphere keeps
+    more than a small fraction of the g dt that gravity adds in one step (a column
+    reaches round-off, test_stack_rests_without_sinking); the old check (KE < 1e-3
+    of the pile's potential energy) passed 3 cm/s chatter."""
+    cfg, r, _, ends = pile
+    bound = 1e-2 * 9.81 * cfg.dt
+    for s, _ in ends:
+        speed = np.linalg.norm(np.asarray(s.velocity), axis=1)
+        rim = r * np.abs(np.asarray(s.spin)).max(axis=1)
+        assert speed.max() < bound, speed.max()
+        assert rim.max() < bound, rim.max()
 
 
 def test_cohesion_with_restitution_never_nan():
