@@ -86,3 +86,15 @@ def central_fd(f, x, h):
 def observe_y(state, totals):
     """Height of slot 0 and the wall-collision count (for 1-particle tests)."""
     return state.position[0, 1], totals.wall_collisions
+
+
+def eps(dtype):
+    """Machine epsilon of a floating dtype (float32: 1.19e-7, float64: 2.22e-16)."""
+    return float(jnp.finfo(dtype).eps)
+
+
+def assert_floats_are(tree, dtype):
+    """Every floating leaf of a pytree (params, state, totals) has ``dtype``."""
+    for leaf in jax.tree.leaves(tree):
+        if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
+            assert jnp.asarray(leaf).dtype == dtype, (jnp.asarray(leaf).dtype, dtype)
