@@ -2,14 +2,21 @@
 
 Compilation dominates the suite's time on a 2-core machine, so the tests use XLA's
 lowest backend optimisation level (numerics are unchanged: no fast-math) and JAX's
-persistent compilation cache, so that identical programs compile once per run.
+persistent compilation cache, so that identical programs compile once per run. The
+bit-exact claims are rerun at the default level by tests/test_xla_default.py, and
+tests/test_float32.py runs the physics users rely on with x64 off.
 """
 
 import os
 import pathlib
 
 os.environ.setdefault("MPLBACKEND", "Agg")
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+# JAXCOH_TEST_XLA_DEFAULT=1 (tests/test_xla_default.py sets it for the subprocess that
+# reruns the bit-exact claims): keep XLA's default optimisation level, as users run.
+if os.environ.get("JAXCOH_TEST_XLA_DEFAULT") == "1":
+    assert "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""), (
+        "JAXCOH_TEST_XLA_DEFAULT=1 but XLA_FLAGS sets an optimisation level")
+elif "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                " --xla_backend_optimization_level=0").strip()
 
@@ -28,8 +35,9 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 # timings on this 2-core machine; files not listed keep their order after these.
 _HEAVY_FIRST = (
     "test_ensemble.py", "test_agglomerate.py", "test_step.py", "test_notebooks.py",
-    "test_coagulation.py", "test_calibrate.py", "test_closed_forms.py",
-    "test_brownian.py", "test_demo.py", "test_cli.py", "test_status.py",
+    "test_coagulation.py", "test_calibrate.py", "test_xla_default.py",
+    "test_closed_forms.py", "test_float32.py", "test_brownian.py", "test_demo.py",
+    "test_cli.py", "test_status.py",
 )
 
 
