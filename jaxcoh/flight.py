@@ -88,7 +88,7 @@ class Deterministic:
     def at(self, r: dict, s):
         """Position on the parabola and exact velocity a time s after the last event.
 
-        ``r`` are rows from :meth:`rows` (and :meth:`noise_rows`), s has their
+        ``r`` are rows from :meth:`rows`, s has their
         leading shape.
         """
         pos = r["x"] + r["u"] * s[:, None] + 0.5 * r["alpha"] * (s * s)[:, None]
@@ -98,9 +98,6 @@ class Deterministic:
         if noise is not None:
             vel = vel + noise[1]
         return pos, vel
-
-    def noise_rows(self, b: Bodies) -> dict:
-        return {}
 
     def finish(self, b: Bodies):
         """Exact flight of every body from its last event to the step end."""
