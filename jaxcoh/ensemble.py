@@ -29,8 +29,8 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from jaxcoh import compiling, simulate
 from jaxcoh import neighbors as nb
-from jaxcoh import simulate
 from jaxcoh.config import Config
 from jaxcoh.errors import (
     NeighborListOverflow,
@@ -448,7 +448,7 @@ class Ensemble:
         # because the step's loop carries start from constants (unvarying).
         local = jax.shard_map(members, mesh=self.mesh, in_specs=(spec,) * 3,
                               out_specs=spec, check_vma=False)
-        self._chunk = jax.jit(local)
+        self._chunk = compiling.jit(local)
 
     def chunk(self, params: Params, state: ParticleState, nbrs: nb.Neighbors):
         """Inside the mesh: advance a padded, sharded batch by one chunk."""

@@ -21,6 +21,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcoh import compiling
 from jaxcoh import neighbors as nb
 from jaxcoh.config import Config
 from jaxcoh.errors import NeighborListOverflow, SimulationError, Status, describe_status
@@ -81,7 +82,9 @@ def rollout(
       :class:`StepInfo` (status OR-ed over steps) and the stacked records (or None).
     """
     observe = observe or default_observe
-    total0 = jax.tree.map(jnp.zeros_like, _info_template(step, params, state, nbrs))
+    # Zeros of the step's info, built without tracing the step a second time.
+    total0 = StepInfo.zeros(state.position.shape[-1], state.radius.shape[-1],
+                            state.position.dtype)
 
     def one(carry, _):
         s, n, tot = carry
@@ -96,6 +99,14 @@ def rollout(
         return state, nbrs, total, None
     if n_steps % record_every:
         raise ValueError(f"record_every={record_every} must divide n_steps={n_steps}")
+    if record_every == 1:  # one scan, not a scan of one-step scans (traces, compiles less)
+        def every(carry, _):
+            carry, _ = one_fn(carry, None)
+            return carry, observe(carry[0], carry[2])
+
+        (state, nbrs, total), records = jax.lax.scan(
+            every, (state, nbrs, total0), None, length=n_steps)
+        return state, nbrs, total, records
 
     def chunk(carry, _):
         carry, _ = jax.lax.scan(one_fn, carry, None, length=record_every)
@@ -105,10 +116,6 @@ def rollout(
     (state, nbrs, total), records = jax.lax.scan(
         chunk_fn, (state, nbrs, total0), None, length=n_steps // record_every)
     return state, nbrs, total, records
-
-
-def _info_template(step, params, state, nbrs) -> StepInfo:
-    return jax.eval_shape(step, params, state, nbrs)[2]
 
 
 @dataclasses.dataclass
@@ -154,7 +161,7 @@ class Runner:
         self.record_every = record_every
         self.step = make_step(config)
         self.observe = observe or default_observe
-        self._chunk = jax.jit(
+        self._chunk = compiling.jit(
             lambda p, s, n: rollout(self.step, p, s, n, chunk_steps, record_every,
                                     self.observe, checkpoint=False))
 
@@ -197,7 +204,7 @@ def grow_buffers(config: Config, status: Status, candidates: int, contacts: int
 
 @functools.lru_cache(maxsize=32)
 def _counts_fn(config: Config):
-    return jax.jit(make_counts(config))
+    return compiling.jit(make_counts(config))
 
 
 def sized(config: Config, params: Params, state: ParticleState, nbrs: nb.Neighbors,
