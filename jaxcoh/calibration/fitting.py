@@ -228,6 +228,11 @@ def _jacobian_fn(fn):
     JVP ``J dz``. The solver's linearisation is then a matrix product, so the model
     (rollout) appears once in the compiled solve instead of once per linearisation,
     materialisation and final Jacobian."""
+    # Jitted (nested in the solve's program): the solver traces the residuals more
+    # than once (shape evaluations, init, the step's linearisation); a jitted function
+    # is traced once per signature and its transformed jaxprs are cached, where a
+    # plain one would trace the rollout and its tangents at every site.
+    @jax.jit
     def with_jac(z):
         def g(y):
             r, status = fn(y, None)

@@ -26,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcoh import cohesion
+from jaxcoh import cohesion, compiling
 from jaxcoh.config import Config
 from jaxcoh.errors import (
     ConfigError,
@@ -48,8 +48,8 @@ ERROR_BITS = _OVERFLOW_BITS | Status.NONFINITE | Status.OUTSIDE_BOX
 #: tangent and the solver around it) dominates a table fit on a CPU; this compiles
 #: several times faster, numerics unchanged (no fast-math). ``fit(...,
 #: compiler_options={})`` restores XLA's default (slower compile, faster long runs).
-FAST_COMPILE = {"xla_backend_optimization_level": 0,
-                "xla_llvm_disable_expensive_passes": True}
+FAST_COMPILE = compiling.options(xla_backend_optimization_level=0,
+                                xla_llvm_disable_expensive_passes=True)
 
 
 def _jit(fn):
@@ -78,17 +78,21 @@ class Model:
     """A problem's model: ``model(params) -> values``; ``model.evaluate`` adds status.
 
     Called on concrete parameters it runs one compiled program (XLA options
-    :data:`FAST_COMPILE`); inside a trace (a fit's solve, ``jacfwd``) it is traced
-    into the caller's program, which is compiled once there.
+    :data:`FAST_COMPILE`); inside a trace (a fit's solve, ``jacfwd``) it is a nested
+    jitted call, compiled once with the caller's program. Nested, because a solver
+    evaluates the model at several sites (shape evaluation, init, linearisation) and
+    a jitted function is traced once per signature, where a plain one would trace
+    the rollout at every site.
     """
 
     def __init__(self, evaluate: Callable):
         self.raw = evaluate
         self._compiled = _jit(evaluate)
+        self._nested = jax.jit(evaluate)  # XLA options belong to top-level jits only
 
     def evaluate(self, params):
         traced = any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(params))
-        return self.raw(params) if traced else self._compiled(params)
+        return self._nested(params) if traced else self._compiled(params)
 
     def __call__(self, params):
         return self.evaluate(params)[0]
