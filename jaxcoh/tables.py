@@ -1,9 +1,10 @@
 """Calibration data tables and fit names, checked without JAX.
 
 ``jaxcoh calibrate CASE.toml DATA.csv --fit ...`` reads its table with
-:func:`jaxcoh.calibrate.read_table`; :func:`check_table` applies the same format
-rules first (NumPy only, before JAX is imported) and checks every cell, so that a bad
-table gets one line naming the line, the column, the value and what is allowed.
+:func:`jaxcoh.calibrate.read_table`, which parses it with :func:`check_table` (the one
+parser of the format; plain Python, importable before JAX): every cell is checked, so
+that a bad table gets one line naming the line, the column, the value and what is
+allowed.
 
 The format: lines starting with ``#`` are comments, and ``# key = value`` lines are
 metadata (``observable`` is required); the first other line is the header, each
@@ -18,8 +19,8 @@ from pathlib import Path
 from jaxcoh.errors import ConfigError
 from jaxcoh.presets import TIO2_AIR
 
-#: observable -> (required columns with units, optional sigma column); the same as
-#: :data:`jaxcoh.calibrate.OBSERVABLES` (a test keeps the two equal).
+#: observable -> (required columns with units, optional sigma column); also
+#: :data:`jaxcoh.calibrate.OBSERVABLES`.
 OBSERVABLES = {
     "height": (dict(time="s", y="m"), "sigma"),
     "rebound_wall": (dict(impact_speed="m/s", rebound_speed="m/s"), "sigma"),
@@ -40,7 +41,7 @@ META = {
 #: The fields of :class:`jaxcoh.Params` (a test keeps them equal).
 PARAM_FIELDS = tuple(TIO2_AIR) + ("gravity", "fluid_velocity")
 
-#: Short names of fit parameters; the same as :data:`jaxcoh.calibrate.ALIASES`.
+#: Short names of fit parameters; also :data:`jaxcoh.calibrate.ALIASES`.
 FIT_ALIASES = {
     "e": "restitution",
     "f": "friction",

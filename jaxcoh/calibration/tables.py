@@ -20,6 +20,7 @@ from jaxcoh.config import Config
 from jaxcoh.errors import ConfigError
 from jaxcoh.params import Params
 from jaxcoh.state import ParticleState
+from jaxcoh.tables import OBSERVABLES, check_table
 
 
 def read_table(path) -> tuple[dict, dict]:
@@ -28,49 +29,14 @@ def read_table(path) -> tuple[dict, dict]:
     Lines starting with ``#`` are comments; ``# key = value`` lines are metadata
     (``observable`` is required). The first other line is the header: each column
     ``name [unit]``. Columns are returned by name (float arrays); their units are in
-    ``meta["units"]``.
+    ``meta["units"]``. Every cell and every metadata value the fit reads is checked
+    first (:func:`jaxcoh.tables.check_table`, the one parser of the format).
+
+    Raises:
+      ConfigError: naming the file, the line, the column and the bad value.
     """
-    meta: dict = {}
-    rows = []
-    header = None
-    for raw in Path(path).read_text().splitlines():
-        line = raw.strip()
-        if not line:
-            continue
-        if line.startswith("#"):
-            body = line[1:].strip()
-            if "=" in body:
-                k, v = body.split("=", 1)
-                meta[k.strip()] = _meta_value(v.strip())
-            continue
-        if header is None:
-            header = [c.strip() for c in line.split(",")]
-            continue
-        rows.append([float(c) for c in line.split(",")])
-    if header is None:
-        raise ConfigError(f"{path}: no header line")
-    if "observable" not in meta:
-        raise ConfigError(f"{path}: needs a '# observable = ...' line ("
-                          f"{', '.join(OBSERVABLES)})")
-    names, units = [], {}
-    for h in header:
-        if "[" in h and h.endswith("]"):
-            n, u = h[:-1].split("[", 1)
-            n, u = n.strip(), u.strip()
-        else:
-            raise ConfigError(f"{path}: column {h!r} has no unit; write 'name [unit]'")
-        names.append(n)
-        units[n] = u
-    data = np.asarray(rows, float).reshape(-1, len(names))
-    meta["units"] = units
-    return meta, {n: data[:, k] for k, n in enumerate(names)}
-
-
-def _meta_value(v: str):
-    try:
-        return float(v)
-    except ValueError:
-        return v
+    meta, cols = check_table(path)
+    return meta, {n: np.asarray(v, float) for n, v in cols.items()}
 
 
 def write_table(path, observable: str, columns: dict, units: dict, meta=None,
@@ -89,15 +55,6 @@ def write_table(path, observable: str, columns: dict, units: dict, meta=None,
         lines.append(",".join(repr(float(v)) for v in row))
     path.write_text("\n".join(lines) + "\n")
     return path
-
-
-#: observable -> (required columns with units, optional sigma column)
-OBSERVABLES = {
-    "height": (dict(time="s", y="m"), "sigma"),
-    "rebound_wall": (dict(impact_speed="m/s", rebound_speed="m/s"), "sigma"),
-    "rebound_pair": (dict(impact_speed="m/s", rebound_speed="m/s"), "sigma"),
-    "merges": (dict(time="s", merges="-"), "sigma"),
-}
 
 
 def problem_from_table(meta: dict, cols: dict, config: Config, params: Params,

@@ -17,18 +17,11 @@ import numpy as np
 
 from jaxcoh.errors import ConfigError
 from jaxcoh.params import Params
+from jaxcoh.tables import FIT_ALIASES, KAPPA
 
-#: Short names accepted wherever a parameter is named.
-ALIASES = {
-    "e": "restitution",
-    "f": "friction",
-    "A": "hamaker",
-    "D_c": "contact_distance",
-    "E": "youngs_modulus",
-    "kappa": "cohesion_strength",
-    "drag": "fluid_viscosity",
-}
-KAPPA = "cohesion_strength"
+#: Short names accepted wherever a parameter is named (one table, kept with the
+#: jax-free checks of ``jaxcoh.tables``).
+ALIASES = FIT_ALIASES
 _UNIT = ("restitution", "porosity")
 _IDENTITY = ("gravity", "fluid_velocity")
 _FIELDS = tuple(f.name for f in dataclasses.fields(Params))
