@@ -1,8 +1,10 @@
 """Compile time of the default step and of its reverse-mode gradient through a rollout.
 
-Each figure is the wall time of ``jax.jit(f).lower(...).compile()`` (tracing, lowering
+Each figure is the wall time of ``jit(f).lower(...).compile()`` (tracing, lowering
 and XLA compilation) in a fresh process with JAX's persistent compilation cache off,
-so nothing is loaded from disk. Median of ``--repeats`` processes.
+so nothing is loaded from disk. Median of ``--repeats`` processes. ``jit`` is
+``jaxcoh.compiling.jit`` (the XLA options ``simulate.run``, ensembles and fits compile
+with); ``--xla-default`` measures plain ``jax.jit`` (XLA's defaults) instead.
 
 * ``step``: ``jax.jit(jc.make_step(config))`` for the default ``Config`` (2-D, 64
   slots, gravity, air, cohesion and merges on, float32 unless ``--x64``);
@@ -37,7 +39,8 @@ jax.config.update("jax_enable_compilation_cache", False)
 import jax.numpy as jnp
 import numpy as np
 import jaxcoh as jc
-from jaxcoh import initial, simulate
+from jaxcoh import compiling, initial, simulate
+jit = jax.jit if {xla_default} else compiling.jit
 
 n = 64
 cfg = jc.Config(dim=2, box=(4.2e-4, 4.2e-4), dt=1e-5, capacity=n)
@@ -51,18 +54,18 @@ step = jc.make_step(cfg)
 what = {what!r}
 t0 = time.perf_counter()
 if what == "step":
-    jax.jit(step).lower(p, st, nbrs).compile()
+    jit(step).lower(p, st, nbrs).compile()
 else:
     def loss(e):
         s, _, _, _ = simulate.rollout(step, p.replace(restitution=e), st, nbrs, 100)
         return jnp.sum(s.position[:, 1])
-    jax.jit(jax.grad(loss)).lower(p.restitution).compile()
+    jit(jax.grad(loss)).lower(p.restitution).compile()
 print(json.dumps(dict(what=what, compile_s=time.perf_counter() - t0)))
 """
 
 
-def measure(what: str, x64: bool) -> float:
-    code = CHILD.format(root=ROOT, x64=x64, what=what)
+def measure(what: str, x64: bool, xla_default: bool = False) -> float:
+    code = CHILD.format(root=ROOT, x64=x64, what=what, xla_default=xla_default)
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
@@ -75,15 +78,19 @@ def main(argv=None):
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--x64", action="store_true")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--xla-default", action="store_true",
+                    help="plain jax.jit (XLA's default options), not jaxcoh.compiling")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
     cases = []
     for what in ("step", "grad_rollout"):
-        times = [measure(what, args.x64) for _ in range(args.repeats)]
+        times = [measure(what, args.x64, args.xla_default)
+                 for _ in range(args.repeats)]
         cases.append(dict(what=what, compile_s=statistics.median(times), times=times))
         if not args.json:
             print(f"{what}: {cases[-1]['compile_s']:.2f} s (median of {args.repeats})")
     out = dict(cases=cases, float=("float64" if args.x64 else "float32"),
+               options="xla default" if args.xla_default else "jaxcoh.compiling",
                loadavg=list(os.getloadavg()), wall_s=time.perf_counter() - t0)
     if args.json:
         print(json.dumps(out))

@@ -139,10 +139,12 @@ def test_dense_box_stays_inside():
                     cohesion="none", criterion="none")
     p = no_fluid(dim=3, gravity=True, restitution=0.95, friction=0.3)
     st = jc.init_state(cfg, p, pos, r, velocity=vel)
-    res = jc.simulate.run(cfg, p, st, 1000, chunk_steps=500, record_every=0)
+    # 500 steps: about four pair collisions per body (mean free path ~0.1 m at ~3 m/s
+    # rms speed), at least two of them checked below.
+    res = jc.simulate.run(cfg, p, st, 500, chunk_steps=500, record_every=0)
     x = np.asarray(res.state.position)
     assert np.all(x - r[:, None] >= -1e-9) and np.all(x + r[:, None] <= 0.5 + 1e-9)
-    assert res.totals.pair_collisions > n
+    assert res.totals.pair_collisions > 2 * n
 
 
 # ---------------------------------------------------------------- resting piles
