@@ -177,7 +177,13 @@ def fit(problem, params: Params, free: Sequence[str], *, method: str | None = No
     else:
         run = _optax(problem, par, params, method, max_steps or 500, learning_rate,
                      tol, gtol, rtol or 0.0, polish, atol)
-    out = jax.jit(jax.vmap(run), compiler_options=opts)(z0)
+    if z0.shape[0] == 1:
+        # One start: no vmap. Batched, the model's conditionals (idle collision rounds,
+        # merges, resting solvers) become selects that run every branch every step.
+        batched = lambda z: jax.tree.map(lambda a: a[None], run(z[0]))  # noqa: E731
+    else:
+        batched = jax.vmap(run)
+    out = jax.jit(batched, compiler_options=opts)(z0)
     z_all, losses, hist, n_iter, done, codes, status, jac, res = (
         np.asarray(a) for a in jax.block_until_ready(out))
     wall = time.perf_counter() - t0
