@@ -318,6 +318,42 @@ def _lm(problem, par, params, max_steps, rtol, atol, with_jacobian):
     return lambda z: _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian)
 
 
+#: Up to this many free parameters the optax fits take their gradients in forward
+#: mode (``jax.jacfwd``: p tangents, no transposition), as the LM Jacobians are.
+FORWARD_GRAD_MAX = 4
+
+
+def _forward_grad(loss_fn):
+    """``loss_fn`` whose reverse-mode gradient is computed in forward mode: a custom
+    VJP that pushes the p tangents through the model with the value (one nested jit,
+    traced once). For a few parameters that is as fast to run as reverse mode and
+    several times faster to trace and compile (no partial evaluation or transpose
+    of the rollout; optax's line search differentiates the loss at several sites)."""
+    @jax.jit
+    def value_grad(z):
+        def f(y):
+            val, status = loss_fn(y)
+            return val, (val, status)
+
+        g, (val, status) = jax.jacfwd(f, has_aux=True)(z)
+        return val, status, g
+
+    @jax.custom_vjp
+    def loss(z):
+        val, status, _ = value_grad(z)
+        return val, status
+
+    def fwd(z):
+        val, status, g = value_grad(z)
+        return (val, status), g
+
+    def bwd(g, cts):
+        return (cts[0] * g,)
+
+    loss.defvjp(fwd, bwd)
+    return loss
+
+
 def _optax(problem, par, params, method, max_steps, learning_rate, tol, gtol, rtol,
            polish, atol):
     fn = _residual_fn(problem, par, params)
@@ -325,6 +361,9 @@ def _optax(problem, par, params, method, max_steps, learning_rate, tol, gtol, rt
     def loss_fn(z):
         r, status = fn(z, None)
         return 0.5 * jnp.mean(r * r), status
+
+    if par.size <= FORWARD_GRAD_MAX:
+        loss_fn = _forward_grad(loss_fn)
 
     opt = _optimizer(method, learning_rate, max_steps)
 
