@@ -181,8 +181,8 @@ def _wall_data():
 
 
 def test_lbfgs_reaches_the_closed_form_wall_estimate():
-    """The gradient-descent path (optax L-BFGS, reverse-mode gradients) ends at the
-    closed-form least-squares estimate and says that it converged."""
+    """The gradient-descent path (optax L-BFGS) ends at the closed-form least-squares
+    estimate and says that it converged; a refit compiles nothing."""
     v, y_obs, e_hat = _wall_data()
     pr = cal.rebound_problem("wall", v, y_obs, 5e-6, sigma=0.002)
     start = jc.Params.tio2(2, restitution=0.6)
@@ -193,6 +193,23 @@ def test_lbfgs_reaches_the_closed_form_wall_estimate():
     hist = res.history[res.best]
     hist = hist[np.isfinite(hist)]
     assert hist.size >= 2 and hist[-1] < hist[0]  # the loss history the figures plot
+    # A refit of the same problem from another start compiles nothing (the solve is
+    # kept with the problem; the base parameters are its argument) and ends there too.
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        again = cal.fit(pr, jc.Params.tio2(2, restitution=0.5), ["e"], method="lbfgs",
+                        max_steps=100, with_uncertainty=False)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    assert again.estimate["restitution"] == pytest.approx(e_hat, rel=1e-6)
+    assert bool(again.converged[again.best])
 
 
 def test_cli_writes_report(tmp_path, capsys):

@@ -171,19 +171,27 @@ def fit(problem, params: Params, free: Sequence[str], *, method: str | None = No
     z0 = _starts(par, params, starts, n_starts, spread, seed)
     opts = FAST_COMPILE if compiler_options is None else compiler_options
     t0 = time.perf_counter()
-    if method == "lm":
-        run = _lm(problem, par, params, max_steps or 100,
-                  1e-8 if rtol is None else rtol, atol, with_uncertainty)
-    else:
-        run = _optax(problem, par, params, method, max_steps or 500, learning_rate,
-                     tol, gtol, rtol or 0.0, polish, atol)
-    if z0.shape[0] == 1:
-        # One start: no vmap. Batched, the model's conditionals (idle collision rounds,
-        # merges, resting solvers) become selects that run every branch every step.
-        batched = lambda z: jax.tree.map(lambda a: a[None], run(z[0]))  # noqa: E731
-    else:
-        batched = jax.vmap(run)
-    out = jax.jit(batched, compiler_options=opts)(z0)
+    single = z0.shape[0] == 1
+    key = (par, method, max_steps, rtol, atol, learning_rate, tol, gtol, polish,
+           with_uncertainty, single, tuple(sorted(opts.items())))
+
+    def build():
+        if method == "lm":
+            run = _lm(problem, par, max_steps or 100, 1e-8 if rtol is None else rtol,
+                      atol, with_uncertainty)
+        else:
+            run = _optax(problem, par, method, max_steps or 500, learning_rate, tol,
+                         gtol, rtol or 0.0, polish, atol)
+        if single:
+            # One start: no vmap. Batched, the model's conditionals (idle collision
+            # rounds, merges, resting solvers) become selects that run every branch.
+            def batched(z, p):
+                return jax.tree.map(lambda a: a[None], run(z[0], p))
+        else:
+            batched = jax.vmap(run, in_axes=(0, None))
+        return jax.jit(batched, compiler_options=opts)
+
+    out = _cached_solve(problem, key, build)(z0, params)
     z_all, losses, hist, n_iter, done, codes, status, jac, res = (
         np.asarray(a) for a in jax.block_until_ready(out))
     wall = time.perf_counter() - t0
@@ -217,10 +225,28 @@ def fit(problem, params: Params, free: Sequence[str], *, method: str | None = No
     return result
 
 
-def _residual_fn(problem, par, params):
-    """``fn(z, args) -> (r, status)``; r is NaN where the model's status is bad."""
+def _cached_solve(problem, key, build):
+    """The jitted solve of ``key`` for ``problem``, built once and kept on the
+    problem (it lives as long as the problem does): a refit with the same free names
+    and options (other starts, other base values: they are arguments of the solve,
+    not constants in it) compiles nothing."""
+    solves = problem.__dict__.get("_fit_solves") if hasattr(problem, "__dict__") else None
+    if solves is None:
+        solves = {}
+        try:
+            object.__setattr__(problem, "_fit_solves", solves)
+        except (AttributeError, TypeError):  # no attribute dict: no cache
+            return build()
+    if key not in solves:
+        solves[key] = build()
+    return solves[key]
+
+
+def _residual_fn(problem, par):
+    """``fn(z, params) -> (r, status)``, ``params`` the base (optimistix's args); r is
+    NaN where the model's status is bad."""
     def fn(z, args):
-        r, status = problem.residuals_and_status(par.to_params(z, params))
+        r, status = problem.residuals_and_status(par.to_params(z, args))
         status = jnp.asarray(status, jnp.int32)
         bad = (status & int(ERROR_BITS)) != 0
         return jnp.where(bad, jnp.nan, r), status
@@ -239,29 +265,29 @@ def _jacobian_fn(fn):
     # is traced once per signature and its transformed jaxprs are cached, where a
     # plain one would trace the rollout and its tangents at every site.
     @jax.jit
-    def with_jac(z):
+    def with_jac(z, args):
         def g(y):
-            r, status = fn(y, None)
+            r, status = fn(y, args)
             return r, (r, status)
 
         jac, (r, status) = jax.jacfwd(g, has_aux=True)(z)
         return r, status, jac
 
     @jax.custom_jvp
-    def core(z):
-        r, status, _ = with_jac(z)
+    def core(z, args):
+        r, status, _ = with_jac(z, args)
         return r, status
 
     @core.defjvp
-    def core_jvp(primals, tangents):
-        (z,), (dz,) = primals, tangents
-        r, status, jac = with_jac(z)
+    def core_jvp(primals, tangents):  # args (the base parameters) are not fitted
+        (z, args), (dz, _) = primals, tangents
+        r, status, jac = with_jac(z, args)
         return (r, status), (jac @ dz, np.zeros(jnp.shape(status), jax.dtypes.float0))
 
-    return lambda z, args: core(z)
+    return core
 
 
-def _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian=True):
+def _lm_loop(fn, z, args, max_steps, rtol, atol, with_jacobian=True):
     """optimistix LM driven step by step (as ``optimistix.least_squares`` does), so
     that the loss history and the status of every accepted point are kept.
 
@@ -270,13 +296,13 @@ def _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian=True):
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.QR())
     options = dict(jac="fwd")
     tags = frozenset()
-    f_struct, aux_struct = jax.eval_shape(lambda: fn(z, None))
-    state = solver.init(fn, z, None, options, f_struct, aux_struct, tags)
+    f_struct, aux_struct = jax.eval_shape(lambda: fn(z, args))
+    state = solver.init(fn, z, args, options, f_struct, aux_struct, tags)
     dyn0, static = eqx.partition(state, eqx.is_array)
     hist0 = jnp.full((max_steps,), jnp.nan, z.dtype)
 
     def terminate(y, st):
-        done, result = solver.terminate(fn, y, None, options, st, tags)
+        done, result = solver.terminate(fn, y, args, options, st, tags)
         result = optx.RESULTS.where(jnp.all(jnp.isfinite(y)), result,
                                     optx.RESULTS.nonfinite)
         return done, result
@@ -292,7 +318,7 @@ def _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian=True):
     def body(c):
         y, k, dyn, hist, status, _, _ = c
         st = eqx.combine(static, dyn)
-        y, st, _ = solver.step(fn, y, None, options, st, tags)
+        y, st, _ = solver.step(fn, y, args, options, st, tags)
         done, result = terminate(y, st)
         r = st.f_info.residual
         hist = hist.at[k].set(0.5 * jnp.mean(r * r))
@@ -313,9 +339,10 @@ def _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian=True):
             jac, r)
 
 
-def _lm(problem, par, params, max_steps, rtol, atol, with_jacobian):
-    fn = _jacobian_fn(_residual_fn(problem, par, params))
-    return lambda z: _lm_loop(fn, z, max_steps, rtol, atol, with_jacobian)
+def _lm(problem, par, max_steps, rtol, atol, with_jacobian):
+    fn = _jacobian_fn(_residual_fn(problem, par))
+    return lambda z, params: _lm_loop(fn, z, params, max_steps, rtol, atol,
+                                      with_jacobian)
 
 
 #: Up to this many free parameters the optax fits take their gradients in forward
@@ -330,36 +357,36 @@ def _forward_grad(loss_fn):
     several times faster to trace and compile (no partial evaluation or transpose
     of the rollout; optax's line search differentiates the loss at several sites)."""
     @jax.jit
-    def value_grad(z):
+    def value_grad(z, args):
         def f(y):
-            val, status = loss_fn(y)
+            val, status = loss_fn(y, args)
             return val, (val, status)
 
         g, (val, status) = jax.jacfwd(f, has_aux=True)(z)
         return val, status, g
 
     @jax.custom_vjp
-    def loss(z):
-        val, status, _ = value_grad(z)
+    def loss(z, args):
+        val, status, _ = value_grad(z, args)
         return val, status
 
-    def fwd(z):
-        val, status, g = value_grad(z)
+    def fwd(z, args):
+        val, status, g = value_grad(z, args)
         return (val, status), g
 
-    def bwd(g, cts):
-        return (cts[0] * g,)
+    def bwd(g, cts):  # the base parameters (args) are not fitted: zero cotangent
+        return cts[0] * g, None
 
     loss.defvjp(fwd, bwd)
     return loss
 
 
-def _optax(problem, par, params, method, max_steps, learning_rate, tol, gtol, rtol,
-           polish, atol):
-    fn = _residual_fn(problem, par, params)
+def _optax(problem, par, method, max_steps, learning_rate, tol, gtol, rtol, polish,
+           atol):
+    fn = _residual_fn(problem, par)
 
-    def loss_fn(z):
-        r, status = fn(z, None)
+    def loss_fn(z, args):
+        r, status = fn(z, args)
         return 0.5 * jnp.mean(r * r), status
 
     if par.size <= FORWARD_GRAD_MAX:
@@ -367,10 +394,10 @@ def _optax(problem, par, params, method, max_steps, learning_rate, tol, gtol, rt
 
     opt = _optimizer(method, learning_rate, max_steps)
 
-    def value_only(z):
-        return loss_fn(z)[0]
+    def run_one(z, params):
+        def value_only(y):
+            return loss_fn(y, params)[0]
 
-    def run_one(z):
         state = opt.init(z)
         hist = jnp.full((max_steps,), jnp.nan, z.dtype)
 
@@ -380,7 +407,7 @@ def _optax(problem, par, params, method, max_steps, learning_rate, tol, gtol, rt
 
         def body(c):
             k, z, state, prev, _, hist, status = c
-            (val, st), g = jax.value_and_grad(loss_fn, has_aux=True)(z)
+            (val, st), g = jax.value_and_grad(loss_fn, has_aux=True)(z, params)
             if method == "lbfgs":
                 upd, state = opt.update(g, state, z, value=val, grad=g,
                                         value_fn=value_only)
@@ -398,16 +425,16 @@ def _optax(problem, par, params, method, max_steps, learning_rate, tol, gtol, rt
         c0 = (jnp.zeros((), jnp.int32), z, state, jnp.asarray(jnp.inf, z.dtype),
               jnp.zeros((), bool), hist, jnp.zeros((), jnp.int32))
         k, z, _, _, done, hist, status = jax.lax.while_loop(cond, body, c0)
-        val, st = loss_fn(z)
+        val, st = loss_fn(z, params)
         converged = done & jnp.isfinite(val)
         code = jnp.asarray(optx.RESULTS.successful._value)
         if polish:  # LM from the optax end: its tolerances decide convergence
             z, val, _, _, converged, code, st2, jac, r = _lm_loop(
-                _jacobian_fn(fn), z, polish, 1e-8, atol)
+                _jacobian_fn(fn), z, params, polish, 1e-8, atol)
             st = st | st2
         else:
-            r, _ = fn(z, None)
-            jac = jax.jacfwd(lambda y: fn(y, None)[0])(z)
+            r, _ = fn(z, params)
+            jac = jax.jacfwd(lambda y: fn(y, params)[0])(z)
         return z, val, hist, k, converged, code, status | st, jac, r
 
     return run_one
