@@ -7,8 +7,11 @@ bit-exact claims are rerun at the default level by tests/test_xla_default.py, an
 tests/test_float32.py runs the physics users rely on with x64 off.
 """
 
+import contextlib
 import os
 import pathlib
+
+import pytest
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 # JAXCOH_TEST_XLA_DEFAULT=1 (tests/test_xla_default.py sets it for the subprocess that
@@ -39,11 +42,34 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 # file at the end (longest-processing-time-first scheduling). Order from per-test
 # timings on this 2-core machine; files not listed keep their order after these.
 _HEAVY_FIRST = (
-    "test_ensemble.py", "test_agglomerate.py", "test_step.py", "test_notebooks.py",
-    "test_coagulation.py", "test_calibrate.py", "test_xla_default.py",
-    "test_closed_forms.py", "test_float32.py", "test_brownian.py", "test_demo.py",
-    "test_cli.py", "test_status.py",
+    "test_calibrate.py", "test_coagulation.py", "test_step.py", "test_notebooks.py",
+    "test_calibrate_gradients.py", "test_agglomerate.py", "test_brownian.py",
+    "test_float32.py", "test_xla_default.py", "test_ensemble.py", "test_jkr.py",
+    "test_closed_forms.py", "test_status.py", "test_compile_once.py", "test_cli.py",
+    "test_demo.py",
 )
+
+
+@contextlib.contextmanager
+def _recording_compiles():
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield compiles
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+
+
+@pytest.fixture
+def record_compiles():
+    """``with record_compiles() as c: ...``: ``c`` lists the XLA compilations inside
+    the block (their durations)."""
+    return _recording_compiles
 
 
 def pytest_collection_modifyitems(session, config, items):

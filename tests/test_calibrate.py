@@ -180,7 +180,7 @@ def _wall_data():
     return v, y_obs, float(v @ y_obs / (v @ v))
 
 
-def test_lbfgs_reaches_the_closed_form_wall_estimate():
+def test_lbfgs_reaches_the_closed_form_wall_estimate(record_compiles):
     """The gradient-descent path (optax L-BFGS) ends at the closed-form least-squares
     estimate and says that it converged; a refit compiles nothing."""
     v, y_obs, e_hat = _wall_data()
@@ -195,18 +195,9 @@ def test_lbfgs_reaches_the_closed_form_wall_estimate():
     assert hist.size >= 2 and hist[-1] < hist[0]  # the loss history the figures plot
     # A refit of the same problem from another start compiles nothing (the solve is
     # kept with the problem; the base parameters are its argument) and ends there too.
-    compiles = []
-
-    def listen(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with record_compiles() as compiles:
         again = cal.fit(pr, jc.Params.tio2(2, restitution=0.5), ["e"], method="lbfgs",
                         max_steps=100, with_uncertainty=False)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == []
     assert again.estimate["restitution"] == pytest.approx(e_hat, rel=1e-6)
     assert bool(again.converged[again.best])

@@ -130,21 +130,12 @@ def test_contact_overflow_bit_and_recovery():
                                   np.asarray(ref.state.velocity))
 
 
-def test_second_run_with_an_equal_config_compiles_nothing():
+def test_second_run_with_an_equal_config_compiles_nothing(record_compiles):
     """simulate.run reuses its compiled chunks (and buffer sizing) across calls."""
     st = jc.init_state(CFG, P, SPREAD, R, velocity=np.full((8, 2), 0.1))
     jc.simulate.run(CFG, P, st, 20, chunk_steps=10, record_every=5)
-    compiles = []
-
-    def listen(event, duration, **kw):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
-        res = jc.simulate.run(CFG, P.replace(restitution=P.restitution * 0.9), st, 20,
-                              chunk_steps=10, record_every=5)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
+    other = P.replace(restitution=P.restitution * 0.9)  # (an eager multiply compiles)
+    with record_compiles() as compiles:
+        res = jc.simulate.run(CFG, other, st, 20, chunk_steps=10, record_every=5)
     assert res.steps == 20
     assert compiles == []

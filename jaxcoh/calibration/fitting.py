@@ -254,24 +254,33 @@ def _residual_fn(problem, par):
     return fn
 
 
+def _value_and_jacfwd(fn):
+    """Jitted ``(z, args) -> (value, aux, d value / dz)`` of ``fn(z, args) -> (value,
+    aux)``: the p tangents pushed through the model with the value (``jax.jacfwd``).
+
+    Jitted, and nested in the solve's program: a solver traces its function at several
+    sites (shape evaluations, init, linearisation, line-search points); a jitted
+    function is traced once per signature, where a plain one would trace the rollout
+    and its tangents at every site."""
+    @jax.jit
+    def value_jac(z, args):
+        def g(y):
+            val, aux = fn(y, args)
+            return val, (val, aux)
+
+        jac, (val, aux) = jax.jacfwd(g, has_aux=True)(z)
+        return val, aux, jac
+
+    return value_jac
+
+
 def _jacobian_fn(fn):
     """``fn`` with the forward-mode Jacobian computed with the residuals (one pass:
     the p tangents pushed through the model together, ``jax.jacfwd``) and a custom
     JVP ``J dz``. The solver's linearisation is then a matrix product, so the model
     (rollout) appears once in the compiled solve instead of once per linearisation,
     materialisation and final Jacobian."""
-    # Jitted (nested in the solve's program): the solver traces the residuals more
-    # than once (shape evaluations, init, the step's linearisation); a jitted function
-    # is traced once per signature and its transformed jaxprs are cached, where a
-    # plain one would trace the rollout and its tangents at every site.
-    @jax.jit
-    def with_jac(z, args):
-        def g(y):
-            r, status = fn(y, args)
-            return r, (r, status)
-
-        jac, (r, status) = jax.jacfwd(g, has_aux=True)(z)
-        return r, status, jac
+    with_jac = _value_and_jacfwd(fn)
 
     @jax.custom_jvp
     def core(z, args):
@@ -356,14 +365,7 @@ def _forward_grad(loss_fn):
     traced once). For a few parameters that is as fast to run as reverse mode and
     several times faster to trace and compile (no partial evaluation or transpose
     of the rollout; optax's line search differentiates the loss at several sites)."""
-    @jax.jit
-    def value_grad(z, args):
-        def f(y):
-            val, status = loss_fn(y, args)
-            return val, (val, status)
-
-        g, (val, status) = jax.jacfwd(f, has_aux=True)(z)
-        return val, status, g
+    value_grad = _value_and_jacfwd(loss_fn)
 
     @jax.custom_vjp
     def loss(z, args):
