@@ -99,20 +99,15 @@ def rollout(
         return state, nbrs, total, None
     if n_steps % record_every:
         raise ValueError(f"record_every={record_every} must divide n_steps={n_steps}")
-    if record_every == 1:  # one scan, not a scan of one-step scans (traces, compiles less)
-        def every(carry, _):
-            carry, _ = one_fn(carry, None)
-            return carry, observe(carry[0], carry[2])
-
-        (state, nbrs, total), records = jax.lax.scan(
-            every, (state, nbrs, total0), None, length=n_steps)
-        return state, nbrs, total, records
-
     def chunk(carry, _):
-        carry, _ = jax.lax.scan(one_fn, carry, None, length=record_every)
+        if record_every == 1:  # one step: no scan of one-step scans (traces less)
+            carry, _ = one_fn(carry, None)
+        else:
+            carry, _ = jax.lax.scan(one_fn, carry, None, length=record_every)
         return carry, observe(carry[0], carry[2])
 
-    chunk_fn = jax.checkpoint(chunk) if checkpoint else chunk
+    # A chunk of several steps is rematerialised as a whole; a single step already is.
+    chunk_fn = jax.checkpoint(chunk) if checkpoint and record_every > 1 else chunk
     (state, nbrs, total), records = jax.lax.scan(
         chunk_fn, (state, nbrs, total0), None, length=n_steps // record_every)
     return state, nbrs, total, records

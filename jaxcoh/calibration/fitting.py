@@ -230,7 +230,7 @@ def _cached_solve(problem, key, build):
     problem (it lives as long as the problem does): a refit with the same free names
     and options (other starts, other base values: they are arguments of the solve,
     not constants in it) compiles nothing."""
-    solves = problem.__dict__.get("_fit_solves") if hasattr(problem, "__dict__") else None
+    solves = getattr(problem, "_fit_solves", None)
     if solves is None:
         solves = {}
         try:
