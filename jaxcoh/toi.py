@@ -31,9 +31,13 @@ def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0):
     event at s = 0 if it approaches (g1 < 0) or is pressed on at rest (g1 <= 0,
     g2 < 0); approaches slower than 1e-6 ``slack`` (a resting-speed scale, m/s) and
     accelerations below 1e-6 ``slack / dt`` count as none, so round-off in a resting
-    contact does not use up collision rounds. The root
-    2 g0 / (sqrt(g1^2 - 2 g2 g0) - g1) is the stable form of the smaller positive
-    root for both g1 < 0 and g2 < 0.
+    contact does not use up collision rounds.
+
+    For g0 > 0 the root is taken in the form without cancellation: approaching
+    (g1 < 0), 2 g0 / (sqrt(g1^2 - 2 g2 g0) - g1); moving away but pressed back
+    (g1 >= 0, g2 < 0), (g1 + sqrt(g1^2 - 2 g2 g0)) / (-g2). (The first form on the
+    second case divides round-off by round-off when g0 is a few ulps, right after a
+    bounce, and found a spurious second impact.)
     """
     touching = g0 <= 0
     eps_v = 1e-6 * slack
@@ -42,9 +46,10 @@ def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0):
     disc = g1 * g1 - 2.0 * g2 * g0
     pos = disc > 0
     sq = jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0)
-    den = sq - g1
+    closing = g1 < 0
+    den = jnp.where(closing, sq - g1, -g2)
     valid = (disc >= 0) & (den > 0)
-    s = 2.0 * g0 / jnp.where(valid, den, 1.0)
+    s = jnp.where(closing, 2.0 * g0, g1 + sq) / jnp.where(valid, den, 1.0)
     late = jnp.where(valid & (s <= smax), s, INF)
     return jnp.where(touching, jnp.where(now, 0.0, INF), late)
 
