@@ -311,7 +311,8 @@ def observe_counts(state: ParticleState, total: StepInfo) -> dict:
 
     Keys: ``time``; ``n_bodies`` (alive slots: free primaries plus agglomerates);
     ``n_agglomerates`` (alive slots of two or more primaries); ``largest`` (primaries
-    in the largest body); cumulative ``collisions``, ``wall_collisions``, ``merges``.
+    in the largest body); cumulative ``collisions``, ``wall_collisions`` (events),
+    ``pair_resting``, ``wall_resting`` (of those, resting contacts), ``merges``.
     """
     alive = state.alive
     n_prim = jnp.where(alive, state.n_primary, 0)
@@ -322,11 +323,10 @@ def observe_counts(state: ParticleState, total: StepInfo) -> dict:
         largest=jnp.max(n_prim),
         collisions=total.pair_collisions,
         wall_collisions=total.wall_collisions,
+        pair_resting=total.pair_resting,
+        wall_resting=total.wall_resting,
         merges=total.merges,
     )
-
-
-_CUMULATIVE = ("collisions", "wall_collisions", "merges", "cohesive_impulse")
 
 
 # ---------------------------------------------------------------------- driver
@@ -554,7 +554,7 @@ class Ensemble:
             if rec is not None:
                 rec = jax.tree.map(lambda v: _host(v)[:size], rec)
                 if isinstance(rec, dict):
-                    for key in _CUMULATIVE:
+                    for key in simulate.CUMULATIVE:
                         if key in rec:
                             if key in offsets:
                                 rec[key] = rec[key] + offsets[key]

@@ -64,7 +64,7 @@ def _gather_update(owner, old, new_i, new_j):
 
 
 def apply_pairs(config, law, params, path, b: Bodies, rows, cand, t_pair, acc_pair, owner,
-                t_abs, tally: Tally):
+                t_abs, near_pair, tally: Tally):
     """Apply the accepted pair events; bodies fly on from their time of impact."""
     pi, pj = cand.i, cand.j
     ri, rj = take(rows, pi), take(rows, pj)
@@ -76,7 +76,7 @@ def apply_pairs(config, law, params, path, b: Bodies, rows, cand, t_pair, acc_pa
     rad_i, rad_j = b.radius[pi], b.radius[pj]
     wi, wj = b.w[pi], b.w[pj]
     out = response.pair(law, params, xi, vi, wi, mi, rad_i, ri["acc"], xj, vj, wj, mj,
-                        rad_j, rj["acc"], b.v_rest[pi] + b.v_rest[pj],
+                        rad_j, rj["acc"], b.v_rest[pi] + b.v_rest[pj], near_pair,
                         net_load=config.friction_load == "net")
     merge = acc_pair & out.stick & config.merge & law.merges
     lam_i, lam_j = ri["lam"], rj["lam"]
@@ -123,14 +123,16 @@ def apply_pairs(config, law, params, path, b: Bodies, rows, cand, t_pair, acc_pa
 
 
 def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, accept,
-                tally: Tally):
+                near_wall, tally: Tally):
     """Apply the accepted wall events; bodies fly on from their time of impact."""
     dim = b.x.shape[-1]
     normal = response.wall_normal(which, dim, b.x.dtype)
     t = jnp.where(accept, t_wall, b.tp)
     pos, vel = path.at(rows, jnp.maximum(t - b.tp, 0.0))
+    near = jnp.take_along_axis(near_wall, which[:, None], axis=-1)[:, 0]
     j, new_v, new_w, new_acc, resting, j_c = response.wall(
-        wall_law, params, normal, vel, b.w, b.mass, b.radius, b.acc, b.v_rest)
+        wall_law, params, normal, vel, b.w, b.mass, b.radius, b.acc, b.v_rest, near,
+        config.dt - t)
     j = jnp.where(accept[:, None], j, 0.0)
     a = accept[:, None]
     b = b.replace(x=jnp.where(a, pos, b.x), v=jnp.where(a, new_v, b.v),
@@ -138,7 +140,9 @@ def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, 
                   acc=jnp.where(a, new_acc, b.acc))
     tally = tally.replace(
         wall_collisions=tally.wall_collisions + _count(accept),
-        wall_resting=tally.wall_resting + _count(accept & resting),
+        # A bounce series collapsed at once (it ends within the step) is an impact,
+        # not a resting contact: only persisting contacts count as resting.
+        wall_resting=tally.wall_resting + _count(accept & resting & near),
         wall_impulse=tally.wall_impulse + jnp.sum(j, axis=0),
         cohesive=tally.cohesive + jnp.where(accept, j_c, 0.0),
     )
@@ -146,8 +150,12 @@ def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, 
 
 
 def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
-                    tally: Tally, with_pairs: bool):
-    """One round; returns (bodies, tally, number of accepted events)."""
+                    near, tally: Tally, with_pairs: bool):
+    """One round; returns (bodies, tally, number of accepted events).
+
+    ``near`` is (pairs, walls) in contact at the step start
+    (:func:`jaxcoh.resting.persisting`): only those contacts can be resting.
+    """
     n = b.x.shape[0]
     dt = config.dt
     box = jnp.asarray(config.box, b.x.dtype)
@@ -173,7 +181,7 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
         def pairs_on(args):
             b, tally = args
             return apply_pairs(config, law, params, path, b, rows, cand, t_pair, acc_pair,
-                               owner, t_abs, tally)
+                               owner, t_abs, near[0], tally)
 
         b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
     else:
@@ -186,13 +194,13 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
     def walls_on(args):
         b, tally = args
         return apply_walls(config, wall_law, params, path, b, rows, t_wall, which,
-                           acc_wall, tally)
+                           acc_wall, near[1], tally)
 
     b, tally = jax.lax.cond(n_wall > 0, walls_on, lambda args: args, (b, tally))
     return b, tally, n_pair + n_wall
 
 
-def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
+def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near,
                tally: Tally):
     """``config.n_rounds`` pair-and-wall rounds, then ``config.wall_rounds`` wall-only
     rounds; once a round accepts nothing, the remaining rounds of its kind are skipped
@@ -205,7 +213,8 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
             def go(args):
                 b, tally = args
                 b, tally, events = collision_round(config, law, wall_law, params, path,
-                                                   b, cand, ub, t_abs, tally, with_pairs)
+                                                   b, cand, ub, t_abs, near, tally,
+                                                   with_pairs)
                 return b, tally, events == 0
 
             return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))

@@ -379,11 +379,20 @@ def summary(run) -> dict[str, Any]:
         largest_agglomerate=int(n_prim.max()) if n_prim.size else 0,
         pair_collisions=int(f["collisions"][-1]),
         wall_collisions=int(f["wall_collisions"][-1]),
+        # of those, resting contacts (runs saved before the key existed: unknown)
+        pair_resting=int(f["pair_resting"][-1]) if "pair_resting" in f else None,
+        wall_resting=int(f["wall_resting"][-1]) if "wall_resting" in f else None,
         merges=int(f["merges"][-1]),
         simulated_time=float(f["time"][-1]),
         steps=int(data.meta.get("steps", 0)),
         wall_time=float(data.meta.get("wall_time", math.nan)),
     )
+
+
+def _split(events: int, resting: int | None) -> str:
+    if resting is None:
+        return ""
+    return f" ({events - resting} impacts, {resting} resting contacts)"
 
 
 def summary_text(s: dict) -> str:
@@ -396,7 +405,9 @@ def summary_text(s: dict) -> str:
         f"bodies at the end: {s['bodies']}\n"
         f"agglomerates: {s['agglomerates']}\n"
         f"largest agglomerate: {s['largest_agglomerate']} particles\n"
-        f"particle-particle collisions: {s['pair_collisions']}\n"
-        f"wall collisions: {s['wall_collisions']}\n"
+        f"particle-particle collisions: {s['pair_collisions']}"
+        f"{_split(s['pair_collisions'], s.get('pair_resting'))}\n"
+        f"wall collisions: {s['wall_collisions']}"
+        f"{_split(s['wall_collisions'], s.get('wall_resting'))}\n"
         f"merges: {s['merges']}\n"
     )

@@ -48,7 +48,7 @@ class PairOutcome:
 
 
 def pair(law: cohesion.CohesionLaw, params, xi, vi, wi, mi, ri, ai, xj, vj, wj, mj, rj,
-         aj, v_rest, net_load: bool = False) -> PairOutcome:
+         aj, v_rest, persisting, net_load: bool = False) -> PairOutcome:
     """Collision of pairs at impact (docs/physics.md 3, 4).
 
     Args:
@@ -56,6 +56,9 @@ def pair(law: cohesion.CohesionLaw, params, xi, vi, wi, mi, ri, ai, xj, vj, wj, 
       xi, vi, wi, mi, ri, ai: body i at impact (position, velocity, spin, mass,
         radius, flight acceleration); likewise for j.
       v_rest: the pair's resting-speed scale (sum of the two bodies').
+      persisting: the pair was in contact at the step start (its gap within
+        :data:`jaxcoh.resting.CONTACT_GAP` of r_i + r_j); only such a contact can
+        be resting, so an impact of bodies that were apart is never one.
       net_load: Coulomb bound on the net instead of the compressive normal load.
     """
     d = xj - xi
@@ -63,7 +66,7 @@ def pair(law: cohesion.CohesionLaw, params, xi, vi, wi, mi, ri, ai, xj, vj, wj, 
     n = d / jnp.where(dist > 0, dist, 1.0)[:, None]
     g = vi - vj
     v_n = jnp.maximum(_dot(n, g), 0.0)
-    resting = v_n <= v_rest
+    resting = (v_n <= v_rest) & persisting
     e = jnp.where(resting, 0.0, params.restitution)
     m_eff = contact.reduced(mi, mj)
     j_c = law.cohesive_impulse(params, mi, mj, ri, rj, v_n)
@@ -108,18 +111,37 @@ def wall_normal(which, dim: int, dtype):
                                                                -1.0)[:, None]
 
 
+def resting_wall(params, v_n, acc_n, v_rest, persisting, t_left):
+    """Whether wall contacts are resting (plastic), not impacts (docs/physics.md 7.5).
+
+    A contact is resting when its approach ``v_n`` is slower than the resting-speed
+    scale ``v_rest`` and either it persists from the step start (``persisting``) or
+    its whole bounce series would end within the step: under the acceleration
+    ``acc_n`` pressing it on, the bounces after an impact at ``v_n`` last
+    2 e v_n / ((1 - e) a_n) in all (drag only shortens them), and resting now leaves
+    the body where it would be at the step end, at rest on the wall. So an impact of
+    a body that arrives from afar keeps its rebound whatever dt is.
+    """
+    e = params.restitution
+    zeno = 2.0 * e * v_n <= (1.0 - e) * jnp.maximum(acc_n, 0.0) * t_left
+    return (v_n <= v_rest) & (persisting | zeno)
+
+
 def wall(law: cohesion.CohesionLaw | None, params, normal, vel, w, mass, radius, acc,
-         v_rest):
+         v_rest, persisting, t_left):
     """Impulse of bodies at walls, their new velocity, spin and acceleration.
 
     With a cohesion ``law`` (``Config.wall_cohesion``) the wall is a sphere of
     :data:`WALL_SCALE` times the body's mass and radius (m* = m, R* = r); a body
     the law sticks loses its normal velocity (J_c caps at e m v_n) and rests there.
+    ``persisting`` (the body touched that wall at the step start) and ``t_left``
+    (the step time left after the impact) decide resting (:func:`resting_wall`).
     Returns (impulse on the body, new velocity, new spin, new acceleration, resting,
     the law's cohesive impulse J_c).
     """
     v_n = jnp.maximum(_dot(normal, vel), 0.0)
-    resting = v_n <= v_rest
+    acc_n = _dot(normal, acc)
+    resting = resting_wall(params, v_n, acc_n, v_rest, persisting, t_left)
     e = jnp.where(resting, 0.0, params.restitution)
     applied = jnp.zeros_like(v_n)
     j_c = jnp.zeros_like(v_n)
@@ -138,7 +160,6 @@ def wall(law: cohesion.CohesionLaw | None, params, normal, vel, w, mass, radius,
     new_w = w + (radius / contact.inertia(mass, radius))[:, None] * contact.cross_nj(
         normal, j)
     # A resting or stuck contact carries the acceleration that presses the body on.
-    acc_n = _dot(normal, acc)
     carry = ((resting | stuck) & (acc_n > 0))[:, None]
     new_acc = jnp.where(carry, acc - acc_n[:, None] * normal, acc)
     return j, new_v, new_w, new_acc, resting, j_c

@@ -27,8 +27,28 @@ import jax.numpy as jnp
 from jaxcoh import contact
 
 
+#: Contacts within this fraction of r_i + r_j (of r at a wall) count as touching for
+#: the resting decision: only a contact that persists from the step start (or one the
+#: end-of-step rest stops, which persists into the next step) can be resting.
+CONTACT_GAP = 0.01
+
+
 def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
+
+
+def persisting(x, radius, alive, pairs, box):
+    """Contacts at the step start: (pairs within :data:`CONTACT_GAP` of touching,
+    (n, 2 dim) walls within it, indexed ``2 axis + side`` as
+    :func:`jaxcoh.toi.wall_toi`)."""
+    pi, pj = pairs.i, pairs.j
+    reach = radius[pi] + radius[pj]
+    dist = contact.safe_norm(x[pj] - x[pi])
+    near_pair = pairs.valid & alive[pi] & alive[pj] & (dist - reach <= CONTACT_GAP * reach)
+    r = radius[:, None]
+    gap = CONTACT_GAP * r
+    near_wall = jnp.stack([x - r <= gap, box - x - r <= gap], axis=-1)
+    return near_pair, near_wall.reshape(x.shape[0], -1) & alive[:, None]
 
 
 def _normals(x, pi, pj):
@@ -41,7 +61,9 @@ def contacts(x, radius, alive, v_rest, pairs, tol, box, dt):
     """Touching pairs (normal, mask) and touching walls (lower, upper masks).
 
     Bodies touch when their gap is below the overlap tolerance or below the distance
-    a body at the resting speed scale covers in one step.
+    a body at the resting speed scale covers in one step, but never beyond
+    :data:`CONTACT_GAP` (a body falling onto a wall from afar at a large dt is not
+    resting on it, however slow it is against ``v_rest``).
     """
     pi, pj = pairs.i, pairs.j
     ok = pairs.valid & alive[pi] & alive[pj]
@@ -49,9 +71,11 @@ def contacts(x, radius, alive, v_rest, pairs, tol, box, dt):
     r = radius[:, None]
     n, dist = _normals(x, pi, pj)
     reach = radius[pi] + radius[pj]
-    slack = jnp.maximum(2.0 * tol * reach, (v_rest[pi] + v_rest[pj]) * dt)
+    slack = jnp.maximum(2.0 * tol * reach, jnp.minimum((v_rest[pi] + v_rest[pj]) * dt,
+                                                       CONTACT_GAP * reach))
     touch = ok & (dist - reach <= slack)
-    wall_slack = jnp.maximum(2.0 * tol * r, v_rest[:, None] * dt)
+    wall_slack = jnp.maximum(2.0 * tol * r, jnp.minimum(v_rest[:, None] * dt,
+                                                        CONTACT_GAP * r))
     lo = alive[:, None] & (x - r <= wall_slack)
     hi = alive[:, None] & (box - x - r <= wall_slack)
     return n, touch, lo, hi

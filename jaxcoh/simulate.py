@@ -51,6 +51,8 @@ def default_observe(state: ParticleState, total: StepInfo):
         n_primary=state.n_primary,
         collisions=total.pair_collisions,
         wall_collisions=total.wall_collisions,
+        pair_resting=total.pair_resting,
+        wall_resting=total.wall_resting,
         merges=total.merges,
         cohesive_impulse=total.cohesive_impulse,
     )
@@ -122,7 +124,8 @@ class RunResult:
       nbrs: final neighbour list (reusable for a continued run).
       frames: dict of stacked records (``time``, ``position``, ``velocity``,
         ``radius``, ``alive``, ``n_primary``, cumulative ``collisions``,
-        ``wall_collisions``, ``merges``, per-frame ``cohesive_impulse``...).
+        ``wall_collisions`` (events), ``pair_resting``, ``wall_resting`` (of those,
+        resting contacts), ``merges``, per-frame ``cohesive_impulse``...).
       totals: accumulated :class:`StepInfo` over the run.
       steps: steps run. wall_time: seconds. reallocations: neighbour-list regrowths.
     """
@@ -225,7 +228,9 @@ def sized(config: Config, params: Params, state: ParticleState, nbrs: nb.Neighbo
     return config.replace(**changes)
 
 
-_CUMULATIVE = ("collisions", "wall_collisions", "merges", "cohesive_impulse")
+#: Frame keys that count from the run's start (offset by the chunk before).
+CUMULATIVE = ("collisions", "wall_collisions", "pair_resting", "wall_resting", "merges",
+              "cohesive_impulse")
 _ERROR_BITS = Status.NONFINITE | Status.OUTSIDE_BOX
 
 
@@ -348,10 +353,10 @@ def run(
             rec = jax.tree.map(np.asarray, rec)
             if frames:
                 off = frames[-1]
-                for key in _CUMULATIVE:
+                for key in CUMULATIVE:
                     if key in rec:
                         rec[key] = rec[key] + off["_base_" + key]
-            base = {"_base_" + key: rec[key][-1] for key in _CUMULATIVE if key in rec}
+            base = {"_base_" + key: rec[key][-1] for key in CUMULATIVE if key in rec}
             rec.update(base)
             frames.append(rec)
         k += 1

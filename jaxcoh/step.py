@@ -54,9 +54,11 @@ class StepInfo:
       pair_collisions: particle-particle events (merges and resting contacts
         included).
       wall_collisions: particle-wall events (resting contacts included).
-      pair_resting: of the pair events, resting contacts (approach slower than the
-        resting-speed scale: plastic, not an impact).
-      wall_resting: of the wall events, resting contacts.
+      pair_resting: of the pair events, resting contacts (in contact at the step
+        start and approaching slower than the resting-speed scale: plastic, not an
+        impact; docs/physics.md 7.5).
+      wall_resting: of the wall events, resting contacts (an impact whose bounce
+        series ends within the step is made plastic too, but counts as an impact).
       merges: agglomeration events.
       merges_soft: sum of the relaxed stick probability over pair events
         (differentiable surrogate of ``merges``).
@@ -180,10 +182,11 @@ def make_step(config: Config):
         acc_s, j_wall_s, j_pair_s = resting.support(b, start_set, tol, bx, dt, sweeps)
         b = b.replace(acc=acc_s)
 
-        # Collision rounds.
+        # Collision rounds (only contacts that touch at the step start can rest).
+        near = resting.persisting(b.x, b.radius, b.alive, cand, bx)
         tally = events.Tally.zeros(config.capacity, config.dim, b.x.dtype)
         b, tally = events.run_rounds(config, law, wall_law, params, path, b, cand, ub,
-                                     state.time, tally)
+                                     state.time, near, tally)
 
         # Flight to the step end; projection, resting contacts and friction there.
         xf, vf = path.finish(b)

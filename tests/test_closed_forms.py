@@ -116,6 +116,56 @@ def test_bounce_sequence(h0, impacts_in_3s):
     assert t_inf > 3.0  # no rest within the paper's 3 s without drag
 
 
+# ------------------------------------------------ 10.4 at the paper's dt = 0.5 s
+def test_bounce_apexes_at_the_papers_large_dt():
+    """Hypothesis 1 at dt = 0.5 s (the paper's largest step): the three drops keep
+    their rebounds, so every step end lies on the flight of bounce n with apex
+    e^(2n) h0 (the apex from the state's energy, y + v^2 / 2g), and every impact is
+    counted as one, none as a resting contact. Before the resting rule asked for a
+    contact that persists from the step start, impacts slower than 2 g dt = 9.8 m/s
+    were made plastic and every drop stopped at its first step end (VALIDATION.md)."""
+    e, r, dt, T = 0.9, 0.01, 0.5, 3.0
+    h0 = np.array([1.8, 1.4, 1.0])
+    cfg = ballistic_config(dt=dt, capacity=3)
+    p = no_fluid(restitution=e, friction=0.3)
+    st = jc.init_state(cfg, p, np.stack([[0.5, 1.0, 1.5], h0], axis=1), r)
+    n = round(T / dt)
+    res = jc.simulate.run(cfg, p, st, n, chunk_steps=n, record_every=1)
+    y = np.asarray(res.frames["position"])[:, :, 1]
+    vy = np.asarray(res.frames["velocity"])[:, :, 1]
+    t = np.asarray(res.frames["time"])
+    apex = y + vy**2 / (2 * G) - r
+    impacts = 0
+    for k in range(3):
+        h = h0[k] - r
+        t0 = math.sqrt(2 * h / G)
+        hits = t0 + np.concatenate([[0.0], np.cumsum(2 * e ** np.arange(1, 8) * t0)])
+        bounce = np.searchsorted(hits, t)  # impacts before each step end
+        np.testing.assert_allclose(apex[:, k], e ** (2 * bounce) * h, rtol=1e-9)
+        impacts += int(np.sum(hits < T))
+    assert int(res.totals.wall_collisions) == impacts == 10
+    assert int(res.totals.wall_resting) == 0
+    assert int(res.totals.status) == 0
+
+
+def test_resting_needs_a_persisting_contact_or_a_bounce_series_inside_the_step():
+    """The resting rule (docs/physics.md 7.5) against its closed form: an approach
+    slower than v_rest rests if the contact persists from the step start, or if the
+    bounces it would start, 2 e v / ((1 - e) a) long in all, end within the step."""
+    from jaxcoh import response
+    e, a, t_left, v_rest = 0.5, 9.81, 0.1, 2.0
+    p = no_fluid(restitution=e)
+    v_zeno = (1 - e) * a * t_left / (2 * e)  # the series lasts exactly t_left
+    v = jnp.asarray([0.5 * v_zeno, 0.99 * v_zeno, 1.01 * v_zeno, 1.5, 1.5, 2.5])
+    near = jnp.asarray([False, False, False, False, True, True])
+    got = response.resting_wall(p, v, jnp.full(6, a), v_rest, near, t_left)
+    assert got.tolist() == [True, True, False, False, True, False]
+    # no pressing acceleration (or pulling away): no series ends, only persisting rests
+    got = response.resting_wall(p, v[:2], jnp.asarray([0.0, -a]), v_rest,
+                                jnp.asarray([False, False]), t_left)
+    assert got.tolist() == [False, False]
+
+
 # ---------------------------------------------------------------- 10.3 two balls
 # Shared by 10.3 and 10.7: two spheres in a 10 m x 2 m box, dt = 10 ms, 100 steps.
 C2, N2 = ballistic_config(box=(10.0, 2.0), dt=1e-2, capacity=2), 100

@@ -51,6 +51,9 @@ def test_summary_counts_match_the_data(demo):
     assert s["pair_collisions"] == int(data.totals["pair_collisions"])
     assert s["merges"] == int(data.totals["merges"])
     assert s["wall_collisions"] == int(data.totals["wall_collisions"])
+    # resting contacts are counted apart from impacts (issue 16, item 6)
+    assert s["pair_resting"] == int(data.totals["pair_resting"]) <= s["pair_collisions"]
+    assert s["wall_resting"] == int(data.totals["wall_resting"]) <= s["wall_collisions"]
     # invariants: primaries are conserved, every merge frees one slot
     assert int(n_prim.sum()) == s["particles"]
     assert s["bodies"] == s["particles"] - s["merges"]
@@ -61,6 +64,8 @@ def test_summary_counts_match_the_data(demo):
                        ("merges", "merges"),
                        ("pair_collisions", "particle-particle collisions")):
         assert f"{label}: {s[key]}" in text
+    impacts = s["pair_collisions"] - s["pair_resting"]
+    assert f"({impacts} impacts, {s['pair_resting']} resting contacts)" in text
     assert f["time"][0] == 0.0 and np.all(np.diff(f["time"]) > 0)
 
 
