@@ -26,7 +26,6 @@ import jax.numpy as jnp
 
 from jaxcoh import contact
 
-
 #: Contacts within this fraction of r_i + r_j (of r at a wall) count as touching for
 #: the resting decision: only a contact that persists from the step start (or one the
 #: end-of-step rest stops, which persists into the next step) can be resting.
