@@ -71,9 +71,11 @@ class Config:
         buffer's size (always enough). :func:`jaxcoh.simulate.run` sizes both
         buffers from what the initial state needs (``sized``) and grows them on
         overflow (a status bit).
-      rest_factor: a contact whose approach speed is below ``rest_factor * |a_n| * dt``
-        (a_n: the normal acceleration pressing it on) is resting: it is made
-        inelastic and the pressing acceleration is carried by the contact.
+      rest_factor: a contact that persists from the step start and approaches slower
+        than ``rest_factor * |a_n| * dt`` (a_n: the normal acceleration pressing it
+        on) is resting: it is made inelastic and the pressing acceleration is carried
+        by the contact (docs/physics.md 7.5; impacts of bodies that were apart keep
+        their rebound at any dt).
       overlap_tolerance: relative overlap (of r_i + r_j, or r at a wall) beyond which
         the end-of-step projection separates bodies (momentum-free, mass-weighted).
       projection_iterations: Jacobi sweeps of that projection and of the resting-

@@ -123,16 +123,22 @@ def apply_pairs(config, law, params, path, b: Bodies, rows, cand, t_pair, acc_pa
 
 
 def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, accept,
-                near_wall, tally: Tally):
-    """Apply the accepted wall events; bodies fly on from their time of impact."""
+                near_wall, last, tally: Tally):
+    """Apply the accepted wall events; bodies fly on from their time of impact.
+
+    In the ``last`` round a slow impact (below the resting-speed scale) is made
+    plastic as a resting contact would be: no round is left for its next bounce,
+    which would otherwise carry the body through the wall by the step end. It still
+    counts as an impact; more rounds (``Config.wall_rounds``) resolve its series.
+    """
     dim = b.x.shape[-1]
     normal = response.wall_normal(which, dim, b.x.dtype)
     t = jnp.where(accept, t_wall, b.tp)
     pos, vel = path.at(rows, jnp.maximum(t - b.tp, 0.0))
     near = jnp.take_along_axis(near_wall, which[:, None], axis=-1)[:, 0]
     j, new_v, new_w, new_acc, resting, j_c = response.wall(
-        wall_law, params, normal, vel, b.w, b.mass, b.radius, b.acc, b.v_rest, near,
-        config.dt - t)
+        wall_law, params, normal, vel, b.w, b.mass, b.radius, b.acc, b.v_rest,
+        near | last, config.dt - t)
     j = jnp.where(accept[:, None], j, 0.0)
     a = accept[:, None]
     b = b.replace(x=jnp.where(a, pos, b.x), v=jnp.where(a, new_v, b.v),
@@ -150,11 +156,12 @@ def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, 
 
 
 def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
-                    near, tally: Tally, with_pairs: bool):
+                    near, tally: Tally, with_pairs: bool, last=False):
     """One round; returns (bodies, tally, number of accepted events).
 
     ``near`` is (pairs, walls) in contact at the step start
     (:func:`jaxcoh.resting.persisting`): only those contacts can be resting.
+    ``last``: this is the step's last round (:func:`apply_walls`).
     """
     n = b.x.shape[0]
     dt = config.dt
@@ -194,7 +201,7 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
     def walls_on(args):
         b, tally = args
         return apply_walls(config, wall_law, params, path, b, rows, t_wall, which,
-                           acc_wall, near[1], tally)
+                           acc_wall, near[1], last, tally)
 
     b, tally = jax.lax.cond(n_wall > 0, walls_on, lambda args: args, (b, tally))
     return b, tally, n_pair + n_wall
@@ -204,17 +211,18 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
                tally: Tally):
     """``config.n_rounds`` pair-and-wall rounds, then ``config.wall_rounds`` wall-only
     rounds; once a round accepts nothing, the remaining rounds of its kind are skipped
-    (a ``lax.cond``: under ``vmap`` both branches run, which is still correct)."""
+    (a ``lax.cond``: under ``vmap`` both branches run, which is still correct). The
+    very last round makes slow wall impacts plastic (:func:`apply_walls`)."""
 
-    def rounds(count, with_pairs, b, tally):
-        def body(_, carry):
+    def rounds(count, with_pairs, final, b, tally):
+        def body(i, carry):
             b, tally, done = carry
 
             def go(args):
                 b, tally = args
                 b, tally, events = collision_round(config, law, wall_law, params, path,
                                                    b, cand, ub, t_abs, near, tally,
-                                                   with_pairs)
+                                                   with_pairs, final & (i == count - 1))
                 return b, tally, events == 0
 
             return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
@@ -222,7 +230,7 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
         b, tally, _ = jax.lax.fori_loop(0, count, body, (b, tally, jnp.asarray(False)))
         return b, tally
 
-    b, tally = rounds(config.n_rounds, True, b, tally)
+    b, tally = rounds(config.n_rounds, True, not config.wall_rounds, b, tally)
     if config.wall_rounds:
-        b, tally = rounds(config.wall_rounds, False, b, tally)
+        b, tally = rounds(config.wall_rounds, False, True, b, tally)
     return b, tally

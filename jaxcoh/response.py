@@ -155,8 +155,10 @@ def wall(law: cohesion.CohesionLaw | None, params, normal, vel, w, mass, radius,
     g_c = vel + radius[:, None] * contact.cross_wn(w, normal)
     j = contact.impulse(normal, g_c, v_n, mass, e, params.friction, applied)
     new_v = vel + j / mass[:, None]
-    # A stuck body keeps no normal velocity (exactly: no zero-time events follow).
-    new_v = new_v - jnp.where(stuck, _dot(normal, new_v), 0.0)[:, None] * normal
+    # A stuck body keeps no normal velocity, exactly (no zero-time events follow):
+    # the wall normal is an axis, so the component is set, not subtracted (a
+    # subtraction left round-off of either sign, depending on XLA's fusion).
+    new_v = jnp.where(stuck[:, None] & (normal != 0), 0.0, new_v)
     new_w = w + (radius / contact.inertia(mass, radius))[:, None] * contact.cross_nj(
         normal, j)
     # A resting or stuck contact carries the acceleration that presses the body on.

@@ -36,18 +36,35 @@ def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
 
 
-def persisting(x, radius, alive, pairs, box):
-    """Contacts at the step start: (pairs within :data:`CONTACT_GAP` of touching,
-    (n, 2 dim) walls within it, indexed ``2 axis + side`` as
-    :func:`jaxcoh.toi.wall_toi`)."""
+def persisting(x, v, radius, alive, a_scale, pairs, box):
+    """Contacts at the step start that can be resting: (pairs (k,), walls (n, 2 dim),
+    indexed ``2 axis + side`` as :func:`jaxcoh.toi.wall_toi`).
+
+    A contact persists when its gap is within :data:`CONTACT_GAP` of r_i + r_j (of r
+    at a wall), G, and its normal speed is below :func:`band_speed` sqrt(2 a G), the
+    speed that carries a body across that band against the acceleration scale
+    ``a_scale`` (per body, m/s^2; a pair adds its two): a body leaving a wall at the
+    step start and coming back within the step, or arriving at it fast, is an
+    impact, not a resting contact, whatever dt is.
+    """
     pi, pj = pairs.i, pairs.j
     reach = radius[pi] + radius[pj]
-    dist = contact.safe_norm(x[pj] - x[pi])
-    near_pair = pairs.valid & alive[pi] & alive[pj] & (dist - reach <= CONTACT_GAP * reach)
+    n, dist = _normals(x, pi, pj)
+    v_sep = _dot(n, v[pj] - v[pi])
+    band = CONTACT_GAP * reach
+    near_pair = (pairs.valid & alive[pi] & alive[pj] & (dist - reach <= band)
+                 & (jnp.abs(v_sep) <= band_speed(a_scale[pi] + a_scale[pj], reach)))
     r = radius[:, None]
+    slow = jnp.abs(v) <= band_speed(a_scale, radius)[:, None]
     gap = CONTACT_GAP * r
-    near_wall = jnp.stack([x - r <= gap, box - x - r <= gap], axis=-1)
+    near_wall = jnp.stack([(x - r <= gap) & slow, (box - x - r <= gap) & slow], axis=-1)
     return near_pair, near_wall.reshape(x.shape[0], -1) & alive[:, None]
+
+
+def band_speed(a_scale, length):
+    """sqrt(2 a G), G = :data:`CONTACT_GAP` ``length``: the fastest normal speed of a
+    contact that can be resting (it crosses the contact band under ``a_scale``)."""
+    return jnp.sqrt(2.0 * a_scale * CONTACT_GAP * length)
 
 
 def _normals(x, pi, pj):
@@ -129,10 +146,11 @@ def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
     return q, wall_dq + dq, pair_fn
 
 
-def support(b, pairs, tol, box, dt, sweeps: int):
+def support(b, pairs, tol, box, dt, sweeps: int, a_scale):
     """Resting contacts at the step start carry the accelerations pressing them.
 
-    For touching bodies that approach slower than the resting speed scale, the part
+    For touching bodies slower than the resting speed scale and than
+    :func:`band_speed` (the contacts :func:`persisting` counts), the part
     of the instantaneous acceleration a - lam v that would push them into each other
     (or into a wall) is cancelled by contact forces (:func:`cancel`). Without it a
     stack sinks by g dt^2 / 2 per step and every resting contact costs a collision
@@ -144,8 +162,11 @@ def support(b, pairs, tol, box, dt, sweeps: int):
     n, touch, lo, hi = contacts(b.x, b.radius, b.alive, 0.0 * b.v_rest, pairs, tol, box,
                                 dt)
     v_n = _dot(n, b.v[pairs.i] - b.v[pairs.j])
-    touch = touch & (jnp.abs(v_n) <= b.v_rest[pairs.i] + b.v_rest[pairs.j])
-    slow = jnp.abs(b.v) <= b.v_rest[:, None]
+    reach = b.radius[pairs.i] + b.radius[pairs.j]
+    touch = touch & (jnp.abs(v_n) <= jnp.minimum(
+        b.v_rest[pairs.i] + b.v_rest[pairs.j],
+        band_speed(a_scale[pairs.i] + a_scale[pairs.j], reach)))
+    slow = jnp.abs(b.v) <= jnp.minimum(b.v_rest, band_speed(a_scale, b.radius))[:, None]
     lo, hi = lo & slow, hi & slow
     drag = b.lam[:, None] * b.v
 
@@ -160,15 +181,19 @@ def support(b, pairs, tol, box, dt, sweeps: int):
     return jax.lax.cond(any_touch, solve, skip, b.acc)
 
 
-def rest(x, v, radius, mass, alive, v_rest, pairs, tol, box, dt, sweeps: int):
-    """Resting contacts at the step end: stop slow approaches (plastic).
+def rest(x, v, radius, mass, alive, v_rest, pairs, tol, box, dt, sweeps: int, a_scale):
+    """Resting contacts at the step end: stop slow approaches (plastic), those
+    slower than the resting speed scale and than :func:`band_speed`.
 
     Returns (v, wall impulse (n, dim), pair normal impulse (k,)).
     """
     n, touch, lo, hi = contacts(x, radius, alive, v_rest, pairs, tol, box, dt)
     v_n = _dot(n, v[pairs.i] - v[pairs.j])
-    touch = touch & (v_n <= v_rest[pairs.i] + v_rest[pairs.j])
-    slow = jnp.abs(v) <= v_rest[:, None]
+    reach = radius[pairs.i] + radius[pairs.j]
+    touch = touch & (v_n <= jnp.minimum(v_rest[pairs.i] + v_rest[pairs.j],
+                                        band_speed(a_scale[pairs.i] + a_scale[pairs.j],
+                                                   reach)))
+    slow = jnp.abs(v) <= jnp.minimum(v_rest, band_speed(a_scale, radius))[:, None]
     lo, hi = lo & slow, hi & slow
 
     def solve(v):

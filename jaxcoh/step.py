@@ -179,11 +179,14 @@ def make_step(config: Config):
             cand, b.x, b.radius, b.alive,
             2.0 * jnp.maximum(tol, 1e-9) * (b.radius[cand.i] + b.radius[cand.j]),
             config.contacts)
-        acc_s, j_wall_s, j_pair_s = resting.support(b, start_set, tol, bx, dt, sweeps)
+        a_scale = b.v_rest / (config.rest_factor * dt) if config.rest_factor else \
+            jnp.zeros_like(b.v_rest)
+        acc_s, j_wall_s, j_pair_s = resting.support(b, start_set, tol, bx, dt, sweeps,
+                                                    a_scale)
         b = b.replace(acc=acc_s)
 
         # Collision rounds (only contacts that touch at the step start can rest).
-        near = resting.persisting(b.x, b.radius, b.alive, cand, bx)
+        near = resting.persisting(b.x, b.v, b.radius, b.alive, a_scale, cand, bx)
         tally = events.Tally.zeros(config.capacity, config.dim, b.x.dtype)
         b, tally = events.run_rounds(config, law, wall_law, params, path, b, cand, ub,
                                      state.time, near, tally)
@@ -201,7 +204,8 @@ def make_step(config: Config):
         xf, n_over, max_over = resting.project(xf, b.radius, b.mass, b.alive, end_set,
                                                tol, bx, sweeps)
         vf, j_wall_r, j_pair_r = resting.rest(xf, vf, b.radius, b.mass, b.alive,
-                                              b.v_rest, end_set, tol, bx, dt, sweeps)
+                                              b.v_rest, end_set, tol, bx, dt, sweeps,
+                                              a_scale)
         j_wall = j_wall_s * dt + j_wall_r
         vf, wf, j_fric = resting.friction(params, xf, vf, b.w, b.radius, b.mass, b.alive,
                                           j_wall, ((end_set, j_pair_r),

@@ -24,7 +24,7 @@ def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
 
 
-def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0):
+def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0, returns=False):
     """Earliest s in [0, smax] where the gap g0 + g1 s + g2 s^2 / 2 reaches 0.
 
     Returns inf when there is none. A touching or overlapping body (g0 <= 0) has its
@@ -38,6 +38,11 @@ def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0):
     (g1 >= 0, g2 < 0), (g1 + sqrt(g1^2 - 2 g2 g0)) / (-g2). (The first form on the
     second case divides round-off by round-off when g0 is a few ulps, right after a
     bounce, and found a spurious second impact.)
+
+    ``returns``: a touching body moving away (g1 > 0) but pressed back (g2 < 0) has
+    its event when it comes back, at (g1 + sqrt(g1^2 - 2 g2 g0)) / (-g2): the next
+    bounce of a body that just bounced, inside the same step. Exact where the gap is
+    a quadratic (walls); pairs take their roots from :func:`pair_toi`.
     """
     touching = g0 <= 0
     eps_v = 1e-6 * slack
@@ -51,7 +56,12 @@ def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0):
     valid = (disc >= 0) & (den > 0)
     s = jnp.where(closing, 2.0 * g0, g1 + sq) / jnp.where(valid, den, 1.0)
     late = jnp.where(valid & (s <= smax), s, INF)
-    return jnp.where(touching, jnp.where(now, 0.0, INF), late)
+    later = INF
+    if returns:
+        back = (g1 > eps_v) & (g2 < 0) & (disc >= 0)
+        s_back = (g1 + sq) / jnp.where(back, -g2, 1.0)
+        later = jnp.where(back & (s_back <= smax), s_back, INF)
+    return jnp.where(touching, jnp.where(now, 0.0, later), late)
 
 
 def wall_toi(x, u, alpha, radius, tp, alive, v_rest, box, dt):
@@ -64,8 +74,8 @@ def wall_toi(x, u, alpha, radius, tp, alive, v_rest, box, dt):
     r = radius[:, None]
     smax = (dt - tp)[:, None]
     slack = v_rest[:, None]
-    lo = first_root(x - r, u, alpha, smax, slack, dt)
-    hi = first_root(box - r - x, -u, -alpha, smax, slack, dt)
+    lo = first_root(x - r, u, alpha, smax, slack, dt, returns=True)
+    hi = first_root(box - r - x, -u, -alpha, smax, slack, dt, returns=True)
     s_all = jnp.stack([lo, hi], axis=-1).reshape(n, 2 * dim)
     s_all = jnp.where(alive[:, None], s_all, INF)
     which = jnp.argmin(s_all, axis=-1)

@@ -148,6 +148,31 @@ def test_bounce_apexes_at_the_papers_large_dt():
     assert int(res.totals.status) == 0
 
 
+def test_bounces_inside_one_large_step_follow_the_closed_form():
+    """A ball leaving the floor at v0 = 0.5 m/s with dt = 0.5 s bounces six times
+    inside the step (impact k at (2 v0 / g)(1 - e^k)/(1 - e)); the step end lies on
+    the seventh flight, y = r + e^6 v0 s - g s^2 / 2. It touches the floor at the step
+    start but leaves it, so none of its returns is a resting contact (each is slower
+    than 2 g dt = 9.8 m/s), and each return is found although the flight starts at
+    the wall (docs/physics.md 7.5, 9)."""
+    e, r, v0, dt = 0.9, 0.01, 0.5, 0.5
+    cfg = ballistic_config(dt=dt, n_rounds=4, wall_rounds=10)
+    p = no_fluid(restitution=e)
+    st = jc.init_state(cfg, p, [[1.0, r]], r, velocity=[[0.0, v0]])
+    s, _, info = jax.jit(jc.make_step(cfg))(p, st, jc.allocate(cfg, st))
+    k = np.arange(1, 12)
+    hits = 2 * v0 / G * (1 - e**k) / (1 - e)
+    n_hits = int(np.sum(hits < dt))
+    assert n_hits == 6
+    t_last = hits[n_hits - 1]
+    v_last = e**n_hits * v0
+    sft = dt - t_last
+    assert float(s.position[0, 1]) == pytest.approx(r + v_last * sft - 0.5 * G * sft**2,
+                                                    abs=1e-12)
+    assert float(s.velocity[0, 1]) == pytest.approx(v_last - G * sft, abs=1e-12)
+    assert int(info.wall_collisions) == n_hits and int(info.wall_resting) == 0
+
+
 def test_resting_needs_a_persisting_contact_or_a_bounce_series_inside_the_step():
     """The resting rule (docs/physics.md 7.5) against its closed form: an approach
     slower than v_rest rests if the contact persists from the step start, or if the
