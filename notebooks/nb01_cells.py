@@ -31,7 +31,7 @@ E_REST = 0.9
 DT_PAPER = 0.1                        # hypotheses 1 and 2
 DT_PAPER_H3 = 0.1 if QUICK else 0.5   # hypothesis 3 ("a 0.5 time step")
 DT_FINE = 0.05 if QUICK else 1e-3     # converged (see the convergence section)
-DT_SCAN = [0.1, 0.05] if QUICK else [0.5, 0.1, 0.03, 0.01, 1e-3]
+DT_SCAN = [0.1, 0.05] if QUICK else [0.5, 0.1, 0.03, 0.01, 3e-3, 1e-3]
 T_H1, T_H2, T_H3 = (1.0, 1.0, 0.5) if QUICK else (3.0, 5.0, 2.0)
 DC_PAPER, DC_PHYS = 0.02e-9, 0.4e-9
 CAP = 10
@@ -39,7 +39,11 @@ CAP = 10
 # One Config family for everything: the hypothesis 2 case (Stokes drag, seed-literal J_c,
 # Zhou-Li beta), 10 slots, a neighbour cutoff covering the whole box (no regrowth).
 BASE = scenarios.make_config(scenarios.load_case("hypothesis2"), n_particles=CAP)
-BASE = BASE.replace(capacity=CAP, cutoff=3.0)
+# 16 wall-only rounds: at the paper's dt = 0.5 s a sphere bouncing on the floor makes
+# up to a dozen impacts in one step (each resolved at its time of impact; the rounds
+# stop as soon as one finds nothing, so they cost nothing at small dt). With the
+# default 2, the step's last round makes the remaining slow impacts plastic.
+BASE = BASE.replace(capacity=CAP, cutoff=3.0, wall_rounds=16)
 print(BASE)
 _RUNNERS = {}
 
@@ -71,7 +75,8 @@ def simulate_case(pos, radius, vel, dt, T, p, seed=0):
               velocity=np.asarray(state.velocity)[None],
               radius=np.asarray(state.radius)[None], alive=np.asarray(state.alive)[None],
               n_primary=np.asarray(state.n_primary)[None], collisions=np.array([0]),
-              wall_collisions=np.array([0]), merges=np.array([0]),
+              wall_collisions=np.array([0]), pair_resting=np.array([0]),
+              wall_resting=np.array([0]), merges=np.array([0]),
               cohesive_impulse=np.zeros((1, CAP)))
     keep = f["time"] <= T + 1e-9
     return {k: np.concatenate([f0[k], f[k][keep]]) for k in f0}
@@ -293,13 +298,18 @@ plt.show()
 
 fig, axes = plt.subplots(1, 3, figsize=(15, 3.4))
 for ax, (name, f) in zip(axes, h3_runs.items()):
-    ax.step(f["time"], f["collisions"], where="post", label="particle-particle collisions")
+    # impacts: pair events less the resting contacts (bodies lying against each other)
+    impacts = f["collisions"] - f["pair_resting"]
+    ax.step(f["time"], impacts, where="post", label="particle-particle impacts")
     ax.step(f["time"], f["merges"], where="post", label="agglomerations")
-    c, m = int(f["collisions"][-1]), int(f["merges"][-1])
+    c, m = int(impacts[-1]), int(f["merges"][-1])
     H3_SUMMARY[name].update(collisions=c, merges=m, ratio=m / c if c else np.nan,
-                            wall_collisions=int(f["wall_collisions"][-1]),
+                            resting_pair_contacts=int(f["pair_resting"][-1]),
+                            wall_impacts=int(f["wall_collisions"][-1]
+                                             - f["wall_resting"][-1]),
+                            resting_wall_contacts=int(f["wall_resting"][-1]),
                             bodies_left=int(f["alive"][-1].sum()))
-    ax.set_title(f"Fig. 7: {name}\nmerges : collisions = {m} : {c}")
+    ax.set_title(f"Fig. 7: {name}\nmerges : impacts = {m} : {c}")
     ax.set_xlabel("t (s)"); ax.legend(fontsize=7)
 axes[0].set_ylabel("accumulated number")
 plt.show()
@@ -324,9 +334,12 @@ for dt in DT_SCAN:
     f3 = simulate_case(POS3, R3, V3, dt, T_H3, params(DC_PHYS))
     ke = 0.5 * np.sum((4 / 3) * np.pi * f3["radius"][-1] ** 3 * 4230.0 *
                       np.sum(f3["velocity"][-1] ** 2, axis=-1) * f3["alive"][-1])
-    conv.append(dict(dt=dt, h1_max_err=float(err), h3_collisions=int(f3["collisions"][-1]),
-                     h3_wall=int(f3["wall_collisions"][-1]), h3_merges=int(f3["merges"][-1]),
-                     h3_final_ke=float(ke)))
+    conv.append(dict(dt=dt, h1_max_err=float(err),
+                     h3_collisions=int(f3["collisions"][-1] - f3["pair_resting"][-1]),
+                     h3_wall=int(f3["wall_collisions"][-1] - f3["wall_resting"][-1]),
+                     h3_resting_pair=int(f3["pair_resting"][-1]),
+                     h3_resting_wall=int(f3["wall_resting"][-1]),
+                     h3_merges=int(f3["merges"][-1]), h3_final_ke=float(ke)))
     print(conv[-1])
 
 fig, axes = plt.subplots(1, 3, figsize=(14, 3.3))
@@ -335,7 +348,7 @@ axes[0].loglog(dts, [max(c["h1_max_err"], 1e-12) for c in conv], "o-")
 axes[0].set_title("H1: max |y - closed form| (m)")
 axes[1].semilogx(dts, [c["h3_collisions"] for c in conv], "o-", label="pair")
 axes[1].semilogx(dts, [c["h3_wall"] for c in conv], "s-", label="wall")
-axes[1].set_title("H3: collisions in 2 s"); axes[1].legend()
+axes[1].set_title("H3: impacts in 2 s (resting contacts apart)"); axes[1].legend()
 axes[2].semilogx(dts, [c["h3_final_ke"] for c in conv], "o-")
 axes[2].set_title("H3: final kinetic energy (J)")
 for ax in axes:
