@@ -85,6 +85,33 @@ def test_bounce_heights_float32():
         assert seg.max() == pytest.approx(e ** (2 * k) * h0, abs=atol), k
 
 
+def test_bounce_apexes_at_the_papers_large_dt_float32():
+    """The hypothesis-1 drops at dt = 0.5 s (docs/physics.md 7.5): every step end lies
+    on the flight of bounce n with apex e^(2n) h0 (from the energy y + v^2 / 2g), all
+    10 impacts counted as impacts. Tolerance: a few roundings of the height and of
+    v^2 / 2g per event (6 steps, at most 4 events), 100 EPS h0."""
+    e, r, dt, T = 0.9, 0.01, 0.5, 3.0
+    h0 = np.array([1.8, 1.4, 1.0])
+    cfg = ballistic_config(dt=dt, capacity=3)
+    p = no_fluid(restitution=e, friction=0.3)
+    st = jc.init_state(cfg, p, np.stack([[0.5, 1.0, 1.5], h0], axis=1), r)
+    assert_floats_are((p, st), F32)
+    n = round(T / dt)
+    res = jc.simulate.run(cfg, p, st, n, chunk_steps=n, record_every=1)
+    y = np.asarray(res.frames["position"], np.float64)[:, :, 1]
+    vy = np.asarray(res.frames["velocity"], np.float64)[:, :, 1]
+    t = np.asarray(res.frames["time"], np.float64)
+    apex = y + vy**2 / (2 * G) - r
+    for k in range(3):
+        h = h0[k] - r
+        t0 = math.sqrt(2 * h / G)
+        hits = t0 + np.concatenate([[0.0], np.cumsum(2 * e ** np.arange(1, 8) * t0)])
+        bounce = np.searchsorted(hits, t)
+        np.testing.assert_allclose(apex[:, k], e ** (2 * bounce) * h, atol=100 * EPS * h)
+    assert int(res.totals.wall_collisions) == 10
+    assert int(res.totals.wall_resting) == 0
+
+
 @pytest.mark.parametrize("e", [1.0, 0.9])
 def test_toi_gradient_float32(e):
     """PHYSICS.md 10.1: final y 0.5119 / 0.470710 and dy/dy0 = -e, by autodiff of the
