@@ -28,10 +28,11 @@ def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0, returns=False):
     """Earliest s in [0, smax] where the gap g0 + g1 s + g2 s^2 / 2 reaches 0.
 
     Returns inf when there is none. A touching or overlapping body (g0 <= 0) has its
-    event at s = 0 if it approaches (g1 < 0) or is pressed on at rest (g1 <= 0,
-    g2 < 0); approaches slower than 1e-6 ``slack`` (a resting-speed scale, m/s) and
-    accelerations below 1e-6 ``slack / dt`` count as none, so round-off in a resting
-    contact does not use up collision rounds.
+    event at s = 0 if it approaches (g1 < 0) or is pressed on (g2 < 0) at rest
+    (g1 <= 0) or before an overlap can open (disc < 0); approaches slower than
+    1e-6 ``slack`` (a resting-speed scale, m/s) and accelerations below
+    1e-6 ``slack / dt`` count as none, so round-off in a resting contact does not use
+    up collision rounds.
 
     For g0 > 0 the root is taken in the form without cancellation: approaching
     (g1 < 0), 2 g0 / (sqrt(g1^2 - 2 g2 g0) - g1); moving away but pressed back
@@ -47,8 +48,11 @@ def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0, returns=False):
     touching = g0 <= 0
     eps_v = 1e-6 * slack
     eps_a = eps_v / dt
-    now = (g1 < -eps_v) | ((g1 <= eps_v) & (g2 < -eps_a))
     disc = g1 * g1 - 2.0 * g2 * g0
+    # Overlapping (g0 < 0) and pressed back before the gap can open (its largest
+    # value g0 + g1^2 / (2 |g2|) stays below 0, i.e. disc < 0) is an event now too:
+    # an agglomerate that grew into a wall while moving out of it slowly.
+    now = (g1 < -eps_v) | ((g2 < -eps_a) & ((g1 <= eps_v) | (disc < 0)))
     pos = disc > 0
     sq = jnp.where(pos, jnp.sqrt(jnp.where(pos, disc, 1.0)), 0.0)
     closing = g1 < 0

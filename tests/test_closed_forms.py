@@ -173,6 +173,31 @@ def test_bounces_inside_one_large_step_follow_the_closed_form():
     assert int(info.wall_collisions) == n_hits and int(info.wall_resting) == 0
 
 
+def test_wall_gap_roots_against_the_quadratic():
+    """toi.first_root on g(s) = g0 + g1 s + g2 s^2 / 2 against its closed-form roots:
+    an approach; a body moving away and pressed back, from a few ulps above the wall
+    (no cancellation: the root is the return, 2 g1 / |g2|); a body that just bounced
+    (g0 = 0) returns at 2 g1 / |g2| within the step; an overlap that the outward speed
+    cannot open before it is pulled back (g1^2 < 2 |g2| |g0|) is an event now, one it
+    can open is not."""
+    from jaxcoh import toi
+    g, smax = 9.81, 0.5
+
+    def root(g0, g1, g2, returns=True):
+        return float(toi.first_root(jnp.asarray(g0), jnp.asarray(g1), jnp.asarray(g2),
+                                    smax, 1e-3, 1e-3, returns))
+
+    assert root(0.1, -1.0, -g) == pytest.approx((-1.0 + math.sqrt(1 + 2 * g * 0.1)) / g,
+                                                rel=1e-12)
+    assert root(1e-17, 1.0, -g) == pytest.approx(2.0 / g, rel=1e-12)  # the return
+    assert root(0.0, 1.0, -g) == pytest.approx(2.0 / g, rel=1e-12)
+    assert root(0.0, 1.0, -g, returns=False) == math.inf
+    assert root(0.0, 3.0, -g) == math.inf  # returns after the step (0.61 s > 0.5 s)
+    assert root(-1e-3, 1e-2, -g) == 0.0  # 1e-4 < 2 g 1e-3: cannot get out
+    out = math.sqrt(2 * g * 1e-3)
+    assert root(-1e-3, 2 * out, -g) > 0.0  # gets out, comes back later
+
+
 def test_resting_needs_a_persisting_contact_or_a_bounce_series_inside_the_step():
     """The resting rule (docs/physics.md 7.5) against its closed form: an approach
     slower than v_rest rests if the contact persists from the step start, or if the
