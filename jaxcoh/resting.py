@@ -67,6 +67,15 @@ def band_speed(a_scale, length):
     return jnp.sqrt(2.0 * a_scale * CONTACT_GAP * length)
 
 
+def _slow_bounds(v_rest, a_scale, radius, pairs):
+    """The speeds below which touching contacts count as resting: the resting-speed
+    scale, and never above :func:`band_speed` ((pairs (k,), bodies (n,)))."""
+    pi, pj = pairs.i, pairs.j
+    pair = jnp.minimum(v_rest[pi] + v_rest[pj],
+                       band_speed(a_scale[pi] + a_scale[pj], radius[pi] + radius[pj]))
+    return pair, jnp.minimum(v_rest, band_speed(a_scale, radius))
+
+
 def _normals(x, pi, pj):
     d = x[pj] - x[pi]
     dist = contact.safe_norm(d)
@@ -162,11 +171,9 @@ def support(b, pairs, tol, box, dt, sweeps: int, a_scale):
     n, touch, lo, hi = contacts(b.x, b.radius, b.alive, 0.0 * b.v_rest, pairs, tol, box,
                                 dt)
     v_n = _dot(n, b.v[pairs.i] - b.v[pairs.j])
-    reach = b.radius[pairs.i] + b.radius[pairs.j]
-    touch = touch & (jnp.abs(v_n) <= jnp.minimum(
-        b.v_rest[pairs.i] + b.v_rest[pairs.j],
-        band_speed(a_scale[pairs.i] + a_scale[pairs.j], reach)))
-    slow = jnp.abs(b.v) <= jnp.minimum(b.v_rest, band_speed(a_scale, b.radius))[:, None]
+    pair_slow, body_slow = _slow_bounds(b.v_rest, a_scale, b.radius, pairs)
+    touch = touch & (jnp.abs(v_n) <= pair_slow)
+    slow = jnp.abs(b.v) <= body_slow[:, None]
     lo, hi = lo & slow, hi & slow
     drag = b.lam[:, None] * b.v
 
@@ -189,11 +196,9 @@ def rest(x, v, radius, mass, alive, v_rest, pairs, tol, box, dt, sweeps: int, a_
     """
     n, touch, lo, hi = contacts(x, radius, alive, v_rest, pairs, tol, box, dt)
     v_n = _dot(n, v[pairs.i] - v[pairs.j])
-    reach = radius[pairs.i] + radius[pairs.j]
-    touch = touch & (v_n <= jnp.minimum(v_rest[pairs.i] + v_rest[pairs.j],
-                                        band_speed(a_scale[pairs.i] + a_scale[pairs.j],
-                                                   reach)))
-    slow = jnp.abs(v) <= jnp.minimum(v_rest, band_speed(a_scale, radius))[:, None]
+    pair_slow, body_slow = _slow_bounds(v_rest, a_scale, radius, pairs)
+    touch = touch & (v_n <= pair_slow)
+    slow = jnp.abs(v) <= body_slow[:, None]
     lo, hi = lo & slow, hi & slow
 
     def solve(v):

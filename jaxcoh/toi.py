@@ -60,11 +60,8 @@ def first_root(g0, g1, g2, smax, slack=0.0, dt=1.0, returns=False):
     valid = (disc >= 0) & (den > 0)
     s = jnp.where(closing, 2.0 * g0, g1 + sq) / jnp.where(valid, den, 1.0)
     late = jnp.where(valid & (s <= smax), s, INF)
-    later = INF
-    if returns:
-        back = (g1 > eps_v) & (g2 < 0) & (disc >= 0)
-        s_back = (g1 + sq) / jnp.where(back, -g2, 1.0)
-        later = jnp.where(back & (s_back <= smax), s_back, INF)
+    # Moving away (g1 > 0), ``late`` is already the return root (g1 + sq) / (-g2).
+    later = jnp.where(g1 > eps_v, late, INF) if returns else INF
     return jnp.where(touching, jnp.where(now, 0.0, later), late)
 
 
