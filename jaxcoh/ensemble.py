@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import time as _time
 from collections.abc import Callable, Sequence
 
 import jax
@@ -29,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxcoh import compiling, simulate
+from jaxcoh import compiling, driver, simulate
 from jaxcoh import neighbors as nb
 from jaxcoh.config import Config
 from jaxcoh.errors import (
@@ -45,8 +44,7 @@ from jaxcoh.step import StepInfo, make_step
 AXIS = "batch"
 """Name of the mesh axis the batch is sharded over."""
 
-_REALLOC_BITS = simulate.REGROW_BITS
-_ERROR_BITS = Status.NONFINITE | Status.OUTSIDE_BOX
+_ERROR_BITS = driver.ERROR_BITS
 
 
 # ---------------------------------------------------------------------- errors
@@ -330,19 +328,8 @@ def observe_counts(state: ParticleState, total: StepInfo) -> dict:
 
 
 # ---------------------------------------------------------------------- driver
-@dataclasses.dataclass(frozen=True)
-class Reallocation:
-    """One regrowth of the shared neighbour list (the chunk was repeated).
-
-    Attributes:
-      step: first step of the repeated chunk.
-      members: members whose status asked for it.
-      statuses: their status bits, in the order of ``members``.
-    """
-
-    step: int
-    members: tuple[int, ...]
-    statuses: tuple[Status, ...]
+#: One regrowth of the shared list (the chunk was repeated), with its members.
+Reallocation = driver.Reallocation
 
 
 @dataclasses.dataclass
@@ -464,9 +451,17 @@ class Ensemble:
         validate: bool = True,
         capacity_multiplier: float | None = None,
         extra_capacity: int | None = None,
-        progress: Callable[[dict], None] | None = None,
+        progress: Callable[[dict], None] | bool | None = None,
     ) -> EnsembleResult:
-        """Host driver: run every member ``n_steps`` steps; see :func:`run`."""
+        """Host driver: run every member ``n_steps`` steps; see :func:`run`.
+
+        ``progress`` gets the dict :func:`jaxcoh.simulate.run` gives (steps,
+        total_steps, time, rate in steps/s, eta in s, members); ``True`` prints it
+        with :func:`jaxcoh.simulate.print_progress`."""
+        if progress is True:
+            progress = simulate.print_progress()
+        elif progress is False:
+            progress = None
         size = batch_size(state)
         if not is_batched_params(params):
             if validate:
@@ -490,7 +485,6 @@ class Ensemble:
                             extra_capacity=extra)
         elif batch_size(nbrs) != size:
             raise ValueError(f"nbrs hold {batch_size(nbrs)} members, state {size}")
-        cutoff, skin = nbrs.cutoff, nbrs.skin or None
 
         padded = padded_size(size, self.n_devices)
         index = np.minimum(np.arange(padded), size - 1)  # repeat the last member
@@ -499,76 +493,11 @@ class Ensemble:
             return _shard(_take(tree, index), self.mesh)
 
         p_dev = to_mesh(params)
-        s_dev, n_dev = to_mesh(state), to_mesh(nbrs)
         n_chunks = -(-n_steps // self.chunk_steps)
-        frames: list[dict] = []
-        offsets: dict[str, np.ndarray] = {}
-        total = None
-        reallocs: list[Reallocation] = []
-        start = _time.perf_counter()
-        k = 0
-        while k < n_chunks:
-            new_s, new_n, tot, rec = self.chunk(p_dev, s_dev, n_dev)
-            status = _host(tot.status)[:size]
-            bad = np.nonzero(status & int(_REALLOC_BITS))[0]
-            if bad.size:
-                step0 = k * self.chunk_steps
-                flags = tuple(Status(int(status[i])) for i in bad)
-                reallocs.append(Reallocation(step0, tuple(int(i) for i in bad), flags))
-                if len(reallocs) > max_reallocations:
-                    desc = "; ".join(f"member {i}: {describe_status(f)}"
-                                     for i, f in zip(bad, flags, strict=True))
-                    raise EnsembleOverflow(
-                        f"neighbour list still overflowing after {max_reallocations} "
-                        f"reallocations in the chunk starting at step {step0} ({desc});"
-                        " raise Config.pair_capacity, Config.cutoff or lower "
-                        "Config.dt", bad, dict(zip(bad, flags, strict=True)))
-                host_state = jax.tree.map(_host, s_dev)
-                host_state = _take(host_state, np.arange(size))
-                union = Status(int(np.bitwise_or.reduce(status[bad])))
-                grown = simulate.grow_buffers(
-                    config, union, int(_host(tot.candidates)[:size].max()),
-                    int(_host(tot.contacts)[:size].max()))
-                if grown != config:
-                    self._build(grown)
-                    config = self.config
-                if union & Status.CUTOFF_TOO_SMALL:
-                    need = max(nb.required_cutoff(config, s)
-                               for s in unstack(host_state)) * 1.5
-                    if need > cutoff:
-                        cutoff, skin = 1.5 * need, None
-                if union & Status.NEIGHBOR_OVERFLOW:
-                    # The rule of jaxcoh.neighbors.grow, for the widest member.
-                    extra = max(int(0.5 * nbrs.idx.shape[-1]), 64, config.capacity,
-                                2 * (extra or 0))
-                nbrs = allocate(config, host_state, cutoff=cutoff, skin=skin,
-                                capacity_multiplier=mult, extra_capacity=extra)
-                cutoff, skin = nbrs.cutoff, nbrs.skin or None
-                n_dev = to_mesh(nbrs)
-                continue  # repeat the chunk from its saved start
-            failed = np.nonzero(status & int(_ERROR_BITS))[0]
-            if failed.size:
-                _raise_members(status, failed, k * self.chunk_steps, new_s, size)
-            s_dev, n_dev = new_s, new_n
-            total = tot if total is None else simulate.accumulate(total, tot)
-            if rec is not None:
-                rec = jax.tree.map(lambda v: _host(v)[:size], rec)
-                if isinstance(rec, dict):
-                    for key in simulate.CUMULATIVE:
-                        if key in rec:
-                            if key in offsets:
-                                rec[key] = rec[key] + offsets[key]
-                            offsets[key] = rec[key][:, -1:]
-                frames.append(rec)
-            k += 1
-            if progress is not None:
-                elapsed = _time.perf_counter() - start
-                done = k * self.chunk_steps
-                progress(dict(steps=done, total_steps=n_chunks * self.chunk_steps,
-                              members=size, rate=size * done / max(elapsed, 1e-12)))
-        out: dict = {}
-        if frames:
-            out = jax.tree.map(lambda *xs: np.concatenate(xs, axis=1), *frames)
+        drv = _EnsembleDriver(self, p_dev, to_mesh(state), nbrs, to_mesh, size, mult,
+                              progress, max_reallocations)
+        wall = drv.loop(0, n_chunks)
+        config, s_dev, n_dev, total = self.config, drv.s_dev, drv.n_dev, drv.total
         if total is None:
             total = jax.tree.map(
                 jnp.zeros_like,
@@ -578,15 +507,72 @@ class Ensemble:
         return EnsembleResult(
             state=_take(jax.tree.map(_host, s_dev), sl),
             nbrs=_take(jax.tree.map(_host, n_dev), sl),
-            frames=out,
+            frames=drv.frames.joined(),
             totals=_take(jax.tree.map(_host, total), sl),
             steps=n_chunks * self.chunk_steps,
-            wall_time=_time.perf_counter() - start,
-            reallocations=reallocs,
+            wall_time=wall,
+            reallocations=drv.reallocations,
             config=config,
             n_devices=self.n_devices,
             padded_size=padded,
         )
+
+
+class _EnsembleDriver(driver.Driver):
+    """:meth:`Ensemble.run`'s hooks of the shared chunk loop
+    (:class:`jaxcoh.driver.Driver`): per-member status, one regrowth for the batch."""
+
+    frame_axis = 1
+
+    def __init__(self, ens, p_dev, s_dev, nbrs, to_mesh, size, mult, progress,
+                 max_reallocations):
+        super().__init__(ens.chunk_steps, max_reallocations, progress)
+        self.ens, self.p_dev, self.s_dev = ens, p_dev, s_dev
+        self.nbrs, self.n_dev, self.to_mesh = nbrs, to_mesh(nbrs), to_mesh
+        self.size, self.mult = size, mult
+
+    def advance(self):
+        s, n, tot, rec = self.ens.chunk(self.p_dev, self.s_dev, self.n_dev)
+        return (s, n), tot, rec
+
+    def statuses(self, tot):
+        return _host(tot.status)[: self.size]
+
+    def regrow(self, status, tot):
+        config = self.ens.config
+        host_state = _take(jax.tree.map(_host, self.s_dev), np.arange(self.size))
+        grow = driver.regrowth(
+            config, status, int(_host(tot.candidates)[: self.size].max()),
+            int(_host(tot.contacts)[: self.size].max()), self.nbrs.cutoff,
+            lambda: max(nb.required_cutoff(config, s) for s in unstack(host_state)))
+        if grow.config != config:
+            self.ens._build(grow.config)
+        if grow.relist:
+            self.nbrs = allocate(self.ens.config, host_state, capacity_multiplier=self.mult,
+                                 **nb.grow_kwargs(config, self.nbrs, grow.need_cutoff))
+            self.n_dev = self.to_mesh(self.nbrs)
+
+    def describe(self, bad, flags):
+        return "; ".join(f"member {int(i)}: {describe_status(f)}"
+                         for i, f in zip(bad, flags, strict=True))
+
+    def overflow_error(self, message, bad, flags):
+        return EnsembleOverflow(message, bad, dict(zip(bad, flags, strict=True)))
+
+    def fail(self, status, failed, step, new):
+        _raise_members(status, failed, step, new[0], self.size)
+
+    def commit(self, new):
+        self.s_dev, self.n_dev = new
+
+    def host_record(self, rec):
+        return jax.tree.map(lambda v: _host(v)[: self.size], rec)
+
+    def sim_time(self):
+        return float(_host(self.s_dev.time)[: self.size].max())
+
+    def members(self):
+        return self.size
 
 
 def _raise_members(status, failed, step, state, size):

@@ -149,7 +149,7 @@ def grow_kwargs(config: Config, nbrs: Neighbors, need_cutoff: float | None = Non
     if need_cutoff is not None and need_cutoff > nbrs.cutoff:
         return dict(cutoff=1.5 * need_cutoff)
     n = max(config.capacity, 1)
-    extra = max(-(-nbrs.idx.shape[1] // (2 * n)), 1)  # +50 % pairs, per particle
+    extra = max(-(-nbrs.idx.shape[-1] // (2 * n)), 1)  # +50 % pairs, per particle
     return dict(cutoff=nbrs.cutoff, skin=nbrs.skin or None, extra_capacity=extra)
 
 

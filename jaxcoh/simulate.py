@@ -21,10 +21,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcoh import compiling
+from jaxcoh import compiling, driver
 from jaxcoh import neighbors as nb
 from jaxcoh.config import Config
-from jaxcoh.errors import NeighborListOverflow, SimulationError, Status, describe_status
+from jaxcoh.driver import CUMULATIVE, REGROW_BITS, grow_buffers  # noqa: F401 (API)
+from jaxcoh.errors import NeighborListOverflow, SimulationError, Status
 from jaxcoh.params import Params
 from jaxcoh.state import ParticleState
 from jaxcoh.step import StepInfo, make_counts, make_step
@@ -179,27 +180,6 @@ class Runner:
         return self._chunk(params, state, nbrs)
 
 
-#: Status bits that the host driver recovers from (regrow, repeat the chunk).
-REGROW_BITS = (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL | Status.PAIR_OVERFLOW
-               | Status.CONTACT_OVERFLOW)
-
-
-def grow_buffers(config: Config, status: Status, candidates: int, contacts: int
-                 ) -> Config:
-    """The config with larger pair buffers after an overflow (host).
-
-    ``candidates`` and ``contacts`` are the largest counts the overflowing chunk
-    measured (``StepInfo.candidates``, ``StepInfo.contacts``); each overflowing
-    buffer at least doubles.
-    """
-    changes = {}
-    if status & Status.PAIR_OVERFLOW:
-        changes["pair_capacity"] = max(2 * config.pairs, 2 * int(candidates))
-    if status & Status.CONTACT_OVERFLOW:
-        changes["contact_capacity"] = max(2 * config.contacts, 2 * int(contacts))
-    return config.replace(**changes) if changes else config
-
-
 @functools.lru_cache(maxsize=32)
 def _counts_fn(config: Config):
     return compiling.jit(make_counts(config))
@@ -228,12 +208,6 @@ def sized(config: Config, params: Params, state: ParticleState, nbrs: nb.Neighbo
     return config.replace(**changes)
 
 
-#: Frame keys that count from the run's start (offset by the chunk before).
-CUMULATIVE = ("collisions", "wall_collisions", "pair_resting", "wall_resting", "merges",
-              "cohesive_impulse")
-_ERROR_BITS = Status.NONFINITE | Status.OUTSIDE_BOX
-
-
 def run(
     config: Config,
     params: Params,
@@ -260,7 +234,8 @@ def run(
       chunk_steps: steps per compiled chunk (the unit of overflow recovery).
       record_every: record a frame every that many steps (divides chunk_steps).
       progress: called after each chunk with a dict (steps, total_steps, time,
-        rate in steps/s, eta in s); ``True`` prints one updating line on stderr.
+        rate in steps/s, eta in s, members = 1: :class:`jaxcoh.driver.Driver`);
+        ``True`` prints one updating line on stderr (:func:`print_progress`).
       runner: a :class:`Runner` to reuse compiled chunks.
       max_reallocations: give up growing the neighbour list after this many tries.
       validate: check ``params`` on the host first.
@@ -300,87 +275,93 @@ def run(
     else:
         config = runner.config
     n_chunks = -(-n_steps // runner.chunk_steps)
-    frames: list[dict] = []
-    total = None
-    reallocs = 0
+    drv = _RunDriver(config, runner, params, state, nbrs, alloc, progress,
+                     max_reallocations, checkpoint_every, checkpoint_path)
     k = 0
     if resume and checkpoint_path is not None and _exists(checkpoint_path):
-        ck = _load_checkpoint(checkpoint_path, config, state)
+        k = drv.resume(_load_checkpoint(checkpoint_path, config, state))
+    wall = drv.loop(k, n_chunks)
+    return RunResult(state=drv.state, nbrs=drv.nbrs, frames=drv.frames.joined(),
+                     totals=drv.total, steps=n_chunks * drv.runner.chunk_steps,
+                     wall_time=wall, reallocations=drv.n_reallocations)
+
+
+class _RunDriver(driver.Driver):
+    """:func:`run`'s hooks of the shared chunk loop (:class:`jaxcoh.driver.Driver`)."""
+
+    def __init__(self, config, runner, params, state, nbrs, alloc, progress,
+                 max_reallocations, checkpoint_every, checkpoint_path):
+        super().__init__(runner.chunk_steps, max_reallocations, progress)
+        self.config, self.runner, self.params = config, runner, params
+        self.state, self.nbrs, self.alloc = state, nbrs, alloc
+        self.checkpoint_every, self.checkpoint_path = checkpoint_every, checkpoint_path
+
+    def resume(self, ck) -> int:
+        """Continue from a loaded checkpoint; returns its chunk index."""
         saved = dict(pair_capacity=ck["pair_capacity"],
                      contact_capacity=ck["contact_capacity"])
-        if config.replace(**saved) != config:
-            config = config.replace(**saved)
-            runner = Runner.get(config, runner.chunk_steps, runner.record_every,
-                                runner.observe)
-        state, nbrs, total, k = ck["state"], ck["nbrs"], ck["total"], ck["chunk"]
-        alloc, reallocs = ck["alloc"], ck["reallocations"]
-        if ck["frames"]:
-            frames.append(ck["frames"])
-    start = _time.perf_counter()
-    k0 = k
-    while k < n_chunks:
-        new_state, new_nbrs, tot, rec = runner.chunk(params, state, nbrs)
-        status = Status(int(tot.status))
-        if status & REGROW_BITS:
-            reallocs += 1
-            if reallocs > max_reallocations:
-                raise NeighborListOverflow(
-                    f"neighbour list still overflowing after {max_reallocations} "
-                    f"reallocations at step {k * runner.chunk_steps} "
-                    f"({describe_status(status)}); raise Config.pair_capacity, "
-                    "Config.contact_capacity, Config.cutoff or lower Config.dt")
-            grown = grow_buffers(config, status, tot.candidates, tot.contacts)
-            if grown != config:
-                config = grown
-                runner = Runner.get(config, runner.chunk_steps, runner.record_every,
-                                    runner.observe)
-            if not status & (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL):
-                continue  # repeat the chunk with the larger buffers
-            need = None
-            if status & Status.CUTOFF_TOO_SMALL:
-                # The chunk-start state can under-estimate the travel (a particle
-                # at rest that then falls): grow at least geometrically.
-                need = max(nb.required_cutoff(config, state) * 1.5,
-                           2.0 * nbrs.cutoff)
-            alloc = _Allocation.grown(config, state, nbrs, need)
-            nbrs = alloc.make(config)
-            continue  # repeat the chunk from its saved start
-        if status & _ERROR_BITS:
-            _raise_state_error(status, new_state, k * runner.chunk_steps)
-        state, nbrs = new_state, new_nbrs
-        total = tot if total is None else accumulate(total, tot)
-        if rec is not None:
-            rec = jax.tree.map(np.asarray, rec)
-            if frames:
-                off = frames[-1]
-                for key in CUMULATIVE:
-                    if key in rec:
-                        rec[key] = rec[key] + off["_base_" + key]
-            base = {"_base_" + key: rec[key][-1] for key in CUMULATIVE if key in rec}
-            rec.update(base)
-            frames.append(rec)
-        k += 1
-        if checkpoint_every and (k % checkpoint_every == 0) and k < n_chunks:
-            if alloc is None:
+        if self.config.replace(**saved) != self.config:
+            self._rebuild(self.config.replace(**saved))
+        self.state, self.nbrs, self.total = ck["state"], ck["nbrs"], ck["total"]
+        self.alloc, self.n_reallocations = ck["alloc"], ck["reallocations"]
+        frames = dict(ck["frames"])
+        for key in list(frames):
+            if key.startswith("_base_"):
+                self.frames.offsets[key[len("_base_"):]] = frames.pop(key)
+        if frames:
+            self.frames.chunks.append(frames)
+        return ck["chunk"]
+
+    def _rebuild(self, config):
+        self.config = config
+        r = self.runner
+        self.runner = Runner.get(config, r.chunk_steps, r.record_every, r.observe)
+
+    def advance(self):
+        s, n, tot, rec = self.runner.chunk(self.params, self.state, self.nbrs)
+        return (s, n), tot, rec
+
+    def statuses(self, tot):
+        return np.asarray(tot.status).reshape(1)
+
+    def regrow(self, status, tot):
+        grow = driver.regrowth(self.config, status, tot.candidates, tot.contacts,
+                               self.nbrs.cutoff,
+                               lambda: nb.required_cutoff(self.config, self.state))
+        if grow.config != self.config:
+            self._rebuild(grow.config)
+        if grow.relist:
+            self.alloc = _Allocation.grown(self.config, self.state, self.nbrs,
+                                           grow.need_cutoff)
+            self.nbrs = self.alloc.make(self.config)
+
+    def overflow_error(self, message, bad, flags):
+        return NeighborListOverflow(message)
+
+    def fail(self, status, failed, step, new):
+        _raise_state_error(Status(int(status[0])), new[0], step)
+
+    def commit(self, new):
+        self.state, self.nbrs = new
+
+    def sim_time(self):
+        return float(self.state.time)
+
+    def after_chunk(self, k, n_chunks):
+        if self.checkpoint_every and k % self.checkpoint_every == 0 and k < n_chunks:
+            if self.alloc is None:
                 raise ValueError("checkpoints need run() to allocate the neighbour "
                                  "list (pass nbrs=None)")
-            _save_checkpoint(checkpoint_path, config, state, nbrs, total,
-                             _join_frames(frames, keep_base=True), k, alloc, reallocs)
-        if progress is not None:
-            elapsed = _time.perf_counter() - start
-            done = k * runner.chunk_steps
-            rate = (k - k0) * runner.chunk_steps / max(elapsed, 1e-12)
-            progress(dict(steps=done, total_steps=n_chunks * runner.chunk_steps,
-                          time=float(state.time), rate=rate,
-                          eta=(n_chunks * runner.chunk_steps - done) / rate))
-    return RunResult(state=state, nbrs=nbrs, frames=_join_frames(frames),
-                     totals=total, steps=n_chunks * runner.chunk_steps,
-                     wall_time=_time.perf_counter() - start, reallocations=reallocs)
+            frames = dict(self.frames.joined())
+            frames.update({"_base_" + key: v for key, v in self.frames.offsets.items()})
+            _save_checkpoint(self.checkpoint_path, self.config, self.state, self.nbrs,
+                             self.total, frames, k, self.alloc, self.n_reallocations)
 
 
 def print_progress(stream=None, min_interval: float = 0.5) -> Callable[[dict], None]:
     """A ``progress`` callback printing one updating line: steps, simulated time,
-    rate and ETA (to ``stream``, default stderr)."""
+    rate and ETA (to ``stream``, default stderr); for :func:`run` and
+    :func:`jaxcoh.ensemble.run` alike (an ensemble's line names its members)."""
     import sys
 
     stream = stream or sys.stderr
@@ -393,24 +374,14 @@ def print_progress(stream=None, min_interval: float = 0.5) -> Callable[[dict], N
             return
         last[0] = now
         end = "\n" if final else "\r"
+        members = p.get("members", 1)
+        batch = f" x {members} members" if members > 1 else ""
         stream.write(
             f"step {p['steps']}/{p['total_steps']}  t = {p['time']:.4g} s  "
-            f"{p['rate']:.0f} steps/s  ETA {p['eta']:.0f} s   {end}")
+            f"{p['rate']:.0f} steps/s{batch}  ETA {p['eta']:.0f} s   {end}")
         stream.flush()
 
     return show
-
-
-def _join_frames(frames: list[dict], keep_base: bool = False) -> dict:
-    if not frames:
-        return {}
-    keys = [key for key in frames[0] if keep_base or not key.startswith("_base_")]
-    out = {key: np.concatenate([np.atleast_1d(f[key]) if key.startswith("_base_")
-                                else f[key] for f in frames]) for key in keys}
-    for key in keys:  # one base: the last chunk's
-        if key.startswith("_base_"):
-            out[key] = frames[-1][key]
-    return out
 
 
 @dataclasses.dataclass

@@ -139,3 +139,64 @@ def test_second_run_with_an_equal_config_compiles_nothing(record_compiles):
         res = jc.simulate.run(CFG, other, st, 20, chunk_steps=10, record_every=5)
     assert res.steps == 20
     assert compiles == []
+
+
+def test_ensemble_recovers_as_run_does_with_the_same_progress(record_compiles):
+    """simulate.run and ensemble.run share one chunk loop (jaxcoh.driver): a contact
+    overflow in the ensemble grows the buffer and repeats the chunk as run() does,
+    gives the roomy run's result, and reports progress with the same keys (which
+    print_progress reads)."""
+    from jaxcoh import ensemble as en
+
+    cfg = CFG.replace(contact_capacity=3)
+    st = _touching_row(cfg).replace(velocity=jnp.zeros((8, 2)).at[0, 0].set(0.05))
+    # The roomy reference holds the 7 touching pairs twice over: the buffer the
+    # regrowth makes (2 x 7), so the grown run reuses its compiled chunk.
+    ref = jc.simulate.run(CFG.replace(contact_capacity=14), P, st, 20, chunk_steps=10,
+                          record_every=5)
+    seen_run, seen_ens = [], []
+    res = jc.simulate.run(cfg, P, st, 20, chunk_steps=10, record_every=5,
+                          progress=seen_run.append)
+    ens = en.run(cfg, P, en.stack([st]), 20, chunk_steps=10, record_every=5,
+                 observe=jc.simulate.default_observe, devices=jax.devices()[:1],
+                 progress=seen_ens.append)
+    assert res.reallocations >= 1 and len(ens.reallocations) >= 1
+    assert ens.reallocations[0].members == (0,)
+    assert Status.CONTACT_OVERFLOW in ens.reallocations[0].statuses[0]
+    assert ens.config.contact_capacity == 14 and int(ens.totals.status[0]) == 0
+    np.testing.assert_allclose(np.asarray(ens.state.position[0]),
+                               np.asarray(ref.state.position), rtol=0, atol=1e-15)
+    # The cumulative frame counters run on across chunks (axis 1: members, frames).
+    np.testing.assert_array_equal(ens.frames["wall_collisions"][0],
+                                  ref.frames["wall_collisions"])
+    assert int(ref.frames["collisions"][-1]) == int(ref.totals.pair_collisions) > 0
+    np.testing.assert_array_equal(ens.frames["collisions"][0], ref.frames["collisions"])
+    assert [sorted(p) for p in seen_ens] == [sorted(p) for p in seen_run]
+    assert [p["steps"] for p in seen_ens] == [10, 20] and seen_ens[-1]["eta"] == 0
+    assert seen_ens[-1]["time"] == pytest.approx(20 * CFG.dt)
+    import io
+
+    buf = io.StringIO()
+    show = jc.simulate.print_progress(buf, min_interval=0)
+    for p in seen_ens:
+        show(p | dict(members=3))
+    assert "step 20/20" in buf.getvalue() and "x 3 members" in buf.getvalue()
+
+
+def test_one_regrowth_rule():
+    """driver.regrowth: buffers at least double, a short cutoff grows at least
+    geometrically (the chunk-start state may not show the travel), a pair or
+    contact overflow alone keeps the neighbour list."""
+    from jaxcoh import driver
+
+    cfg = CFG.replace(pair_capacity=10, contact_capacity=4)
+    g = driver.regrowth(cfg, Status.PAIR_OVERFLOW | Status.CONTACT_OVERFLOW, 13, 3,
+                        0.06, lambda: 1 / 0)
+    assert (g.config.pair_capacity, g.config.contact_capacity) == (26, 8)
+    assert not g.relist and g.need_cutoff is None
+    g = driver.regrowth(cfg, Status.CUTOFF_TOO_SMALL, 0, 0, 0.06, lambda: 0.01)
+    assert g.relist and g.need_cutoff == pytest.approx(0.12) and g.config == cfg
+    g = driver.regrowth(cfg, Status.CUTOFF_TOO_SMALL, 0, 0, 0.06, lambda: 0.1)
+    assert g.need_cutoff == pytest.approx(0.15)
+    g = driver.regrowth(cfg, Status.NEIGHBOR_OVERFLOW, 0, 0, 0.06, lambda: 1 / 0)
+    assert g.relist and g.need_cutoff is None

@@ -1,0 +1,232 @@
+"""The host loop that :func:`jaxcoh.simulate.run` and :func:`jaxcoh.ensemble.run` share.
+
+Both drivers advance compiled chunks of steps and, after each chunk, read the status
+bits on the host (one per member; a single run is a batch of one):
+
+- an overflow (:data:`REGROW_BITS`) grows the buffers by one rule
+  (:func:`regrowth`) and repeats the chunk from its saved start;
+- non-finite values or a particle outside the box (:data:`ERROR_BITS`) raise the
+  driver's typed error;
+- otherwise the chunk is accepted: its totals are accumulated, its frames appended
+  with the cumulative counters offset by the chunk before (:class:`Frames`), and
+  the progress callback gets one dict with the same keys for both drivers.
+
+A driver supplies what differs (how a chunk runs, where the status lives, how the
+list is rebuilt, what its errors say) by overriding the hooks of :class:`Driver`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time as _time
+from collections.abc import Callable
+
+import jax
+import numpy as np
+
+from jaxcoh.config import Config
+from jaxcoh.errors import Status
+
+#: Status bits that the host drivers recover from (regrow, repeat the chunk).
+REGROW_BITS = (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL | Status.PAIR_OVERFLOW
+               | Status.CONTACT_OVERFLOW)
+#: Status bits that end a run with an error.
+ERROR_BITS = Status.NONFINITE | Status.OUTSIDE_BOX
+#: Frame keys that count from the run's start (offset by the chunk before).
+CUMULATIVE = ("collisions", "wall_collisions", "pair_resting", "wall_resting", "merges",
+              "cohesive_impulse")
+
+
+def grow_buffers(config: Config, status: Status, candidates: int, contacts: int
+                 ) -> Config:
+    """The config with larger pair buffers after an overflow (host).
+
+    ``candidates`` and ``contacts`` are the largest counts the overflowing chunk
+    measured (``StepInfo.candidates``, ``StepInfo.contacts``); each overflowing
+    buffer at least doubles.
+    """
+    changes = {}
+    if status & Status.PAIR_OVERFLOW:
+        changes["pair_capacity"] = max(2 * config.pairs, 2 * int(candidates))
+    if status & Status.CONTACT_OVERFLOW:
+        changes["contact_capacity"] = max(2 * config.contacts, 2 * int(contacts))
+    return config.replace(**changes) if changes else config
+
+
+@dataclasses.dataclass(frozen=True)
+class Regrowth:
+    """What an overflowing chunk needs before it is repeated (host).
+
+    Attributes:
+      config: the config with its pair buffers grown (:func:`grow_buffers`).
+      relist: the neighbour list must be rebuilt (its buffer or cutoff was short).
+      need_cutoff: the cutoff the rebuilt list must cover, or None to keep it (and
+        grow its pair buffer instead).
+    """
+
+    config: Config
+    relist: bool
+    need_cutoff: float | None
+
+
+def regrowth(config: Config, status: Status, candidates: int, contacts: int,
+             cutoff: float, required_cutoff: Callable[[], float]) -> Regrowth:
+    """The one regrowth rule of both drivers.
+
+    Pair and contact buffers at least double. A short cutoff grows at least
+    geometrically, to ``max(1.5 required, 2 cutoff)``: the chunk-start state can
+    under-estimate the travel (a particle at rest that then falls).
+    ``required_cutoff()`` is :func:`jaxcoh.neighbors.required_cutoff` of the
+    chunk-start state (the largest over an ensemble's members), called only when
+    the cutoff was short.
+    """
+    need = None
+    if status & Status.CUTOFF_TOO_SMALL:
+        need = max(required_cutoff() * 1.5, 2.0 * cutoff)
+    relist = bool(status & (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL))
+    return Regrowth(grow_buffers(config, status, candidates, contacts), relist, need)
+
+
+@dataclasses.dataclass(frozen=True)
+class Reallocation:
+    """One regrowth of the buffers (the chunk was repeated).
+
+    Attributes:
+      step: first step of the repeated chunk.
+      members: members whose status asked for it (``(0,)`` for a single run).
+      statuses: their status bits, in the order of ``members``.
+    """
+
+    step: int
+    members: tuple[int, ...]
+    statuses: tuple[Status, ...]
+
+
+class Frames:
+    """The records of the accepted chunks, joined along the frame ``axis`` (0 for a
+    run, 1 for an ensemble's (member, frame) records); the :data:`CUMULATIVE`
+    counters of a dict record are offset by the last frame of the chunk before."""
+
+    def __init__(self, axis: int = 0):
+        self.axis = axis
+        self.chunks: list = []
+        self.offsets: dict[str, np.ndarray] = {}
+
+    def add(self, rec) -> None:
+        if isinstance(rec, dict):
+            rec = dict(rec)
+            for key in CUMULATIVE:
+                if key in rec:
+                    if key in self.offsets:
+                        rec[key] = rec[key] + self.offsets[key]
+                    self.offsets[key] = np.take(rec[key], [-1], axis=self.axis)
+        self.chunks.append(rec)
+
+    def joined(self):
+        """All frames so far ({} when none)."""
+        if not self.chunks:
+            return {}
+        return jax.tree.map(lambda *xs: np.concatenate(xs, axis=self.axis),
+                            *self.chunks)
+
+
+class Driver:
+    """The chunk loop (:meth:`loop`); a driver overrides the hooks below it."""
+
+    frame_axis = 0
+
+    def __init__(self, chunk_steps: int, max_reallocations: int,
+                 progress: Callable[[dict], None] | None):
+        self.chunk_steps = chunk_steps
+        self.max_reallocations = max_reallocations
+        self.progress = progress
+        self.reallocations: list[Reallocation] = []
+        self.n_reallocations = 0
+        self.total = None
+        self.frames = Frames(self.frame_axis)
+
+    # ------------------------------------------------------------------ hooks
+    def advance(self):
+        """One chunk from the current state: ``(new, totals, records)``."""
+        raise NotImplementedError
+
+    def statuses(self, totals) -> np.ndarray:
+        """The status bits of each member (host int array)."""
+        raise NotImplementedError
+
+    def regrow(self, status: Status, totals) -> None:
+        """Grow what ``status`` (the union of the overflowing members) asks for."""
+        raise NotImplementedError
+
+    def overflow_error(self, message: str, bad: np.ndarray,
+                       flags: tuple[Status, ...]) -> Exception:
+        raise NotImplementedError
+
+    def fail(self, status: np.ndarray, failed: np.ndarray, step: int, new) -> None:
+        """Raise the error for the ``failed`` members."""
+        raise NotImplementedError
+
+    def commit(self, new) -> None:
+        """Make the accepted chunk's output the current state."""
+        raise NotImplementedError
+
+    def host_record(self, rec):
+        return jax.tree.map(np.asarray, rec)
+
+    def sim_time(self) -> float:
+        raise NotImplementedError
+
+    def members(self) -> int:
+        return 1
+
+    def after_chunk(self, k: int, n_chunks: int) -> None:
+        """Called after chunk ``k`` (1-based) was accepted (checkpoints)."""
+
+    def describe(self, bad: np.ndarray, flags: tuple[Status, ...]) -> str:
+        from jaxcoh.errors import describe_status
+
+        return "; ".join(describe_status(f) for f in flags)
+
+    # ------------------------------------------------------------------ loop
+    def loop(self, k: int, n_chunks: int) -> float:
+        """Run chunks ``k .. n_chunks - 1``; returns the wall time (s)."""
+        start = _time.perf_counter()
+        k0 = k
+        while k < n_chunks:
+            new, tot, rec = self.advance()
+            status = np.atleast_1d(self.statuses(tot))
+            bad = np.nonzero(status & int(REGROW_BITS))[0]
+            if bad.size:
+                step0 = k * self.chunk_steps
+                flags = tuple(Status(int(status[i])) for i in bad)
+                self.reallocations.append(
+                    Reallocation(step0, tuple(int(i) for i in bad), flags))
+                self.n_reallocations += 1
+                if self.n_reallocations > self.max_reallocations:
+                    raise self.overflow_error(
+                        f"neighbour list still overflowing after "
+                        f"{self.max_reallocations} reallocations in the chunk starting "
+                        f"at step {step0} ({self.describe(bad, flags)}); raise "
+                        "Config.pair_capacity, Config.contact_capacity, Config.cutoff "
+                        "or lower Config.dt", bad, flags)
+                self.regrow(Status(int(np.bitwise_or.reduce(status[bad]))), tot)
+                continue  # repeat the chunk from its saved start
+            failed = np.nonzero(status & int(ERROR_BITS))[0]
+            if failed.size:
+                self.fail(status, failed, k * self.chunk_steps, new)
+            self.commit(new)
+            self.total = tot if self.total is None else self.total.accumulate(tot)
+            if rec is not None:
+                self.frames.add(self.host_record(rec))
+            k += 1
+            self.after_chunk(k, n_chunks)
+            if self.progress is not None:
+                elapsed = _time.perf_counter() - start
+                done = k * self.chunk_steps
+                rate = (k - k0) * self.chunk_steps / max(elapsed, 1e-12)
+                total_steps = n_chunks * self.chunk_steps
+                self.progress(dict(steps=done, total_steps=total_steps,
+                                   time=self.sim_time(), rate=rate,
+                                   eta=(total_steps - done) / rate,
+                                   members=self.members()))
+        return _time.perf_counter() - start
