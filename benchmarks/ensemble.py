@@ -21,17 +21,20 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
-import statistics
 import sys
 import time
 
 import jax
 import numpy as np
 
-import jaxcoh as jc
-from jaxcoh import ensemble as en
-from jaxcoh import simulate
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
+import jaxcoh as jc  # noqa: E402
+from benchmarks import common  # noqa: E402
+from jaxcoh import ensemble as en  # noqa: E402
+from jaxcoh import simulate  # noqa: E402
 
 RADIUS = 5e-4  # m
 AREA_FRACTION = 0.05
@@ -40,32 +43,17 @@ SPEED = 0.2  # m/s
 
 def case(n: int, dt: float = 1e-4):
     """Config and a state builder for N particles at a fixed area fraction."""
-    side = float(np.sqrt(n * np.pi * RADIUS**2 / AREA_FRACTION))
+    side = common.box_side(2, n, AREA_FRACTION, 2 * RADIUS)
     config = jc.Config(dim=2, box=(side, side), dt=dt, capacity=n, drag="none")
     params = jc.Params.tio2(2, fluid_viscosity=0.0)
-    cells = int(np.ceil(np.sqrt(n)))
-    pitch = side / cells
 
     def state(seed: int):
         rng = np.random.default_rng(seed)
-        ij = np.stack(np.meshgrid(np.arange(cells), np.arange(cells)), -1)
-        ij = ij.reshape(-1, 2)[rng.permutation(cells * cells)[:n]]
-        jitter = rng.uniform(-1, 1, (n, 2)) * (0.5 * pitch - 1.05 * RADIUS)
-        x = (ij + 0.5) * pitch + jitter
+        x = common.jittered_lattice(n, 2, 2 * RADIUS, side, rng, shuffle=True)
         v = rng.normal(0.0, SPEED, (n, 2))
         return jc.init_state(config, params, x, RADIUS, velocity=v, seed=seed)
 
     return config, params, state
-
-
-def _median_time(fn, repeats: int) -> float:
-    jax.block_until_ready(fn())  # warm-up / compile
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        jax.block_until_ready(fn())
-        times.append(time.perf_counter() - t)
-    return statistics.median(times)
 
 
 def measure(b: int, n: int, steps: int, repeats: int, seq_members: int,
@@ -85,7 +73,7 @@ def measure(b: int, n: int, steps: int, repeats: int, seq_members: int,
     jax.block_until_ready(out)
     compile_batched = time.perf_counter() - t0
     status = np.asarray(out[2].status)[:b]
-    t_batched = _median_time(lambda: ens.chunk(p_dev, s_dev, n_dev), repeats)
+    t_batched = common.median_time(lambda: ens.chunk(p_dev, s_dev, n_dev), repeats)
 
     step = jc.make_step(config)
     single = jax.jit(lambda p, s, nl: simulate.rollout(step, p, s, nl, steps, 0,
@@ -98,7 +86,7 @@ def measure(b: int, n: int, steps: int, repeats: int, seq_members: int,
     def sequential():
         return [single(*m) for m in members]
 
-    t_seq = _median_time(sequential, repeats) * b / k
+    t_seq = common.median_time(sequential, repeats) * b / k
     work = b * n * steps
     psps_b, psps_s = work / t_batched, work / t_seq
     return dict(B=b, N=n, psps_batched=psps_b, psps_sequential=psps_s,
@@ -153,7 +141,7 @@ def main(argv=None) -> int:
         backend=jax.default_backend(),
         dtype="float64" if args.x64 else "float32",
         jax=jax.__version__,
-        machine=platform.machine(),
+        machine=common.machine_info(arch=platform.machine()),
         wall_s=time.perf_counter() - start,
     )
     print(json.dumps(out, indent=None if args.json else 2))

@@ -20,8 +20,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
-import time
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +29,10 @@ import numpy as np
 
 jax.config.update("jax_enable_x64", True)
 
+sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+
 import jaxcoh as jc  # noqa: E402
+from benchmarks import common  # noqa: E402
 from jaxcoh import initial  # noqa: E402
 from jaxcoh.simulate import rollout  # noqa: E402
 
@@ -82,14 +85,8 @@ def case(n: int, steps: int, time_steps: int | None = None) -> dict:
     else:
         grd = jax.jit(jax.value_and_grad(lambda t, v: loss(t, v, k, True),
                                          argnums=(0, 1)))
-    jax.block_until_ready(fwd(theta, v0))
-    jax.block_until_ready(grd(theta, v0))
-    t0 = time.perf_counter()
-    jax.block_until_ready(fwd(theta, v0))
-    t_f = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    jax.block_until_ready(grd(theta, v0))
-    t_g = time.perf_counter() - t0
+    t_f = common.median_time(lambda: jax.block_until_ready(fwd(theta, v0)), 1)
+    t_g = common.median_time(lambda: jax.block_until_ready(grd(theta, v0)), 1)
     scale = steps / k
     return dict(N=n, steps=steps, timed_steps=k, forward_s=t_f * scale,
                 grad_s=t_g * scale, ratio=t_g / t_f, peak_mb_checkpointed=mem[True],
@@ -116,7 +113,7 @@ def main(argv=None) -> int:
             cases.append(c)
             if not args.json:
                 print(c, file=sys.stderr)
-    out = dict(cases=cases, quick=bool(args.quick))
+    out = dict(cases=cases, quick=bool(args.quick), machine=common.machine_info())
     print(json.dumps(out, indent=None if args.json else 1))
     return 0
 

@@ -364,17 +364,6 @@ def restitution_curve(speeds, dt_frac, *, eta_n0=None):
 # --- (b) box throughput ---
 
 
-def jittered_lattice(n, box_len, diameter, rng):
-    """n non-overlapping centres on a jittered simple-cubic lattice in [0, L]^3."""
-    per_side = math.ceil(n ** (1.0 / 3.0) - 1e-9)
-    a = box_len / per_side
-    if a <= diameter:
-        raise ValueError("box too small for a jittered lattice")
-    idx = np.array(np.unravel_index(np.arange(n), (per_side,) * 3)).T
-    jitter = rng.uniform(-0.5, 0.5, size=(n, 3)) * (a - diameter) * 0.999
-    return (idx + 0.5) * a + jitter
-
-
 def _write_data(
     path, pos, vel, box_len, diameter=DIAMETER, box_lo=(0.0, 0.0, 0.0), box_hi=None
 ):
@@ -412,8 +401,10 @@ def run_box(
       the end).
     """
     rng = np.random.default_rng(seed)
-    box_len = (N * math.pi * DIAMETER**3 / 6.0 / volume_fraction) ** (1.0 / 3.0)
-    pos = jittered_lattice(N, box_len, DIAMETER, rng)
+    from benchmarks import common
+
+    box_len = common.box_side(3, N, volume_fraction, DIAMETER)
+    pos = common.jittered_lattice(N, 3, DIAMETER, box_len, rng)
     vel = rng.normal(0.0, speed, size=(N, 3))
     with tempfile.TemporaryDirectory() as tmp:
         data = os.path.join(tmp, "box.data")
@@ -798,4 +789,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
+    sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
     main()

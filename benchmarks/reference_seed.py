@@ -410,23 +410,16 @@ def simulate_seed(
 
 
 def jittered_lattice(n, dim, diameter, volume_fraction, rng):
-    """N non-overlapping spheres in a cube (square) at the given volume (area) fraction.
-
-    Centres on a simple-cubic (square) lattice whose spacing gives the volume fraction,
-    each displaced by a random amount small enough that no two spheres can overlap.
+    """N non-overlapping spheres in a cube (square) at the given volume (area) fraction
+    (:func:`benchmarks.common.jittered_lattice` in the box that fraction gives).
 
     Returns:
       (positions (n, d), box length L)
     """
-    vol = (math.pi / 6.0) * diameter**3 if dim == 3 else (math.pi / 4.0) * diameter**2
-    box = (n * vol / volume_fraction) ** (1.0 / dim)
-    per_side = math.ceil(n ** (1.0 / dim) - 1e-9)
-    a = box / per_side
-    if a <= diameter:
-        raise ValueError("volume fraction too high for a jittered lattice")
-    idx = np.array(np.unravel_index(np.arange(n), (per_side,) * dim)).T
-    jitter = rng.uniform(-0.5, 0.5, size=(n, dim)) * (a - diameter) * 0.999
-    return (idx + 0.5) * a + jitter, box
+    from benchmarks import common
+
+    box = common.box_side(dim, n, volume_fraction, diameter)
+    return common.jittered_lattice(n, dim, diameter, box, rng), box
 
 
 def time_per_step(
@@ -613,43 +606,25 @@ def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
     steps, median of ``repeats`` calls after compilation. Returns (s/step, compile s,
     info: steps per call, status bits, candidate and buffer sizes of the last call).
     """
-    import statistics
-
-    import jax
-
     import jaxcoh as jc
-    from jaxcoh import simulate
+    from benchmarks import common
 
     pos, vel, rad, box, dt = seed_case(N, dim=dim, seed=seed, **case_kw)
     config = jc.Config(dim=dim, box=(box,) * dim, dt=dt, capacity=N, drag="stokes")
     params = jc.Params.tio2(dim)
     state = jc.init_state(config, params, pos, rad, velocity=vel)
-    # extra_capacity=1 (N spare pairs; jax-md multiplies it by N for sparse lists):
-    # jaxcoh's default since the O(N^2)-buffer fix, explicit so the figures do not
-    # depend on it
-    nbrs = jc.allocate(config, state, extra_capacity=1)
-    step = jc.make_step(config)
+    nbrs = common.allocate(config, state)
     k = k or int(max(4, min(100, 2e5 // N)))
-
-    @jax.jit
-    def run(params, state, nbrs):
-        return simulate.rollout(step, params, state, nbrs, k, checkpoint=False)[:3]
-
-    t0 = time.perf_counter()
-    jax.block_until_ready(run(params, state, nbrs))
-    compile_s = time.perf_counter() - t0
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = jax.block_until_ready(run(params, state, nbrs))
-        times.append((time.perf_counter() - t0) / k)
-    tot = out[2]
+    run = common.rollout_runner(config, params, state, nbrs, k)
+    compile_s = common.timed(run)
+    per_step = common.median_time(run, repeats, warmup=False) / k
+    tot = run()[2]
     # a set overflow bit means part of the work was dropped: the timing is then a
     # lower bound (simulate.run would regrow the buffers and repeat the chunk)
     info = dict(k=k, status=int(tot.status), candidates_max=int(tot.candidates),
                 pair_capacity=config.pairs, neighbor_buffer=int(nbrs.idx.shape[1]),
                 pair_collisions=int(tot.pair_collisions), merges=int(tot.merges))
-    return statistics.median(times), compile_s, info
+    return per_step, compile_s, info
 
 
 def _slope(ns, ts):

@@ -34,6 +34,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
 import jaxcoh as jc  # noqa: E402
+from benchmarks import common  # noqa: E402
 from benchmarks import throughput as tp  # noqa: E402
 
 
@@ -87,14 +88,14 @@ def main(argv=None):
     one = jax.jit(step)
     bytes_step, flops_step = _cost(one.lower(params, state, nbrs).compile())
     k = 3 if args.quick else 10  # N = 1e5 on 2 loaded cores: 10-25 s per step
-    runner = tp.jaxcoh_runner(config, params, state, nbrs, k)
+    runner = common.rollout_runner(config, params, state, nbrs, k)
     t0 = time.perf_counter()
     runner()
     compile_s = time.perf_counter() - t0
     bw, bw_ts = bandwidth_gbs(repeats=repeats + 2)
     ts = []
     for _ in range(repeats):
-        ts.append(tp.timed(runner) / k)
+        ts.append(common.timed(runner) / k)
     bw2, bw_ts2 = bandwidth_gbs(repeats=repeats + 2)  # before and after: load drift
     bw_med = statistics.median(bw_ts + bw_ts2)
     bandwidth = 2 * 4 * (256 * 2**20 // 4) / bw_med / 1e9

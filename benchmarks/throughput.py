@@ -31,8 +31,6 @@ import argparse
 import json
 import math
 import os
-import platform
-import statistics
 import sys
 import time
 
@@ -40,122 +38,40 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jax  # noqa: E402
 
+from benchmarks import common  # noqa: E402
+
 if "--x64" in sys.argv:
     jax.config.update("jax_enable_x64", True)
 
 
-def enable_compile_cache():
-    """JAX's persistent compilation cache for the benchmarks (outside the repo).
-
-    Compiling the jaxcoh step takes 1-4 minutes on the shared 2-core CPU box; a rerun
-    of the same program (same config, sizes and float width) then loads it instead.
-    Timings are taken after compilation either way; ``compile_s`` in the JSON is a
-    cache load when the program was compiled before. ``JAXCOH_BENCH_CACHE=""`` turns
-    it off.
-    """
-    path = os.environ.get("JAXCOH_BENCH_CACHE",
-                          os.path.join(os.path.expanduser("~"), ".cache", "jaxcoh",
-                                       "jax-bench"))
-    if path:
-        jax.config.update("jax_compilation_cache_dir", path)
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
-    return path or None
-
-
-COMPILE_CACHE = enable_compile_cache()
+COMPILE_CACHE = common.enable_compile_cache()
 
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-import jaxcoh as jc  # noqa: E402
-from jaxcoh import initial, simulate  # noqa: E402
+from jaxcoh import simulate  # noqa: E402
 
-DIAMETER = 1e-6  # m
+DIAMETER = common.DIAMETER  # m
 SPEED = 0.1  # m/s rms per component
 FRACTION = {2: 0.10, 3: 0.05}  # area (2-D) / volume (3-D) fraction
 DT = 2e-7  # s: a step covers ~3.5 % of a diameter at the rms speed
 
 
 def machine_info():
-    cpu = "unknown"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()
-    except OSError:
-        load = (float("nan"),) * 3
-    return dict(
-        cpu=cpu,
-        cores=os.cpu_count(),
-        loadavg=[round(x, 2) for x in load],
-        backend=jax.default_backend(),
-        devices=[str(d) for d in jax.devices()],
-        jax=jax.__version__,
-        python=platform.python_version(),
-        float=("float64" if jax.config.jax_enable_x64 else "float32"),
-        compile_cache=COMPILE_CACHE,
-    )
-
-
-def box_side(dim, n, fraction=None, diameter=DIAMETER):
-    fraction = fraction or FRACTION[dim]
-    vol = math.pi / 6 * diameter**3 if dim == 3 else math.pi / 4 * diameter**2
-    return (n * vol / fraction) ** (1.0 / dim)
+    return common.machine_info(compile_cache=COMPILE_CACHE)
 
 
 def make_case(dim, n, *, dt=DT, fraction=None, speed=SPEED, seed=0, sized=True,
               **config_kw):
     """(config, params, state, nbrs) of N 1 um TiO2 spheres in a closed box in air."""
-    side = box_side(dim, n, fraction)
-    kw = dict(drag="stokes")
-    kw.update(config_kw)
-    config = jc.Config(dim=dim, box=(side,) * dim, dt=dt, capacity=n, **kw)
-    params = jc.Params.tio2(dim)
-    rng = np.random.default_rng(seed)
-    radius = initial.monodisperse(n, DIAMETER)
-    pos = initial.place(radius, config.box, rng)
-    vel = rng.normal(0.0, speed, (n, dim))
-    state = jc.init_state(config, params, pos, radius, velocity=vel, seed=seed)
-    nbrs = allocate(config, state)
+    config, params, state = common.tio2_box(dim, n, dt=dt,
+                                            fraction=fraction or FRACTION[dim],
+                                            speed=speed, seed=seed, **config_kw)
+    nbrs = common.allocate(config, state)
     if sized:
         # What jaxcoh.simulate.run does: buffers sized from the initial state (x2).
         config = simulate.sized(config, params, state, nbrs)
     return config, params, state, nbrs
-
-
-def allocate(config, state, **kw):
-    """``jc.allocate`` with a per-particle extra buffer of 1 pair.
-
-    jax-md multiplies ``extra_capacity`` by N for sparse formats. jaxcoh's old default
-    (``extra_capacity = capacity``) allocated N^2 extra pairs, clamped to all N(N-1)/2
-    pairs (an O(N^2) list; reported, and fixed in ``jaxcoh.neighbors`` since: the
-    default is now 1). Passing 1 explicitly keeps the benchmarks independent of that
-    default: N spare slots.
-    """
-    return jc.allocate(config, state, extra_capacity=1, **kw)
-
-
-def jaxcoh_runner(config, params, state, nbrs, k):
-    """A jitted k-step rollout; returns a thunk that runs it once and blocks."""
-    step = jc.make_step(config)
-
-    @jax.jit
-    def run(params, state, nbrs):
-        s, n, tot, _ = simulate.rollout(step, params, state, nbrs, k, checkpoint=False)
-        return s, n, tot
-
-    def go():
-        out = run(params, state, nbrs)
-        jax.block_until_ready(out)
-        return out
-
-    return go
 
 
 def jaxmd_runner(config, params, state, nbrs, k, dt=None):
@@ -197,22 +113,6 @@ def jaxmd_runner(config, params, state, nbrs, k, dt=None):
     return go
 
 
-def timed(fn):
-    t0 = time.perf_counter()
-    fn()
-    return time.perf_counter() - t0
-
-
-def side_by_side(runners, repeats):
-    """Compile each runner, then time them interleaved; returns medians (s) and all."""
-    compile_s = [timed(r) for r in runners]
-    times = [[] for _ in runners]
-    for _ in range(repeats):
-        for i, r in enumerate(runners):
-            times[i].append(timed(r))
-    return [statistics.median(t) for t in times], times, compile_s
-
-
 def steps_for(n, quick):
     """Steps per timed call: enough work per call to swamp dispatch overhead."""
     target = 3e5 if quick else 1e6  # particle-steps per call
@@ -222,9 +122,9 @@ def steps_for(n, quick):
 def measure_case(dim, n, quick, repeats):
     config, params, state, nbrs = make_case(dim, n)
     k = steps_for(n, quick)
-    rc = jaxcoh_runner(config, params, state, nbrs, k)
+    rc = common.rollout_runner(config, params, state, nbrs, k)
     rm = jaxmd_runner(config, params, state, nbrs, k)
-    (tc, tm), all_t, comp = side_by_side([rc, rm], repeats)
+    (tc, tm), all_t, comp = common.side_by_side([rc, rm], repeats)
     _, _, tot = rc()
     return dict(
         dim=dim, N=n,
@@ -265,8 +165,8 @@ def profile(dim, n, quick, repeats, only=None):
     for name, kw in variants.items():
         cfg = base_cfg.replace(**kw)
         st = state
-        runner = jaxcoh_runner(cfg, params, st, nbrs, k)
-        (t, tm), _, _ = side_by_side([runner, md], repeats)
+        runner = common.rollout_runner(cfg, params, st, nbrs, k)
+        (t, tm), _, _ = common.side_by_side([runner, md], repeats)
         _, _, tot = runner()
         rows.append(dict(variant=name, s_per_step=t / k, jaxmd_s_per_step=tm / k,
                          ratio=tm / t, candidates_max=int(tot.candidates),
@@ -276,9 +176,9 @@ def profile(dim, n, quick, repeats, only=None):
         return dict(dim=dim, N=n, steps_per_call=k, rows=rows)
     # dilute: no resting contacts, almost no candidates (the same N, 100x the volume)
     cfg_d, p_d, s_d, n_d = make_case(dim, n, fraction=FRACTION[dim] / 100.0)
-    runner = jaxcoh_runner(cfg_d, p_d, s_d, n_d, k)
+    runner = common.rollout_runner(cfg_d, p_d, s_d, n_d, k)
     md_d = jaxmd_runner(cfg_d, p_d, s_d, n_d, k)
-    (t, tm), _, _ = side_by_side([runner, md_d], repeats)
+    (t, tm), _, _ = common.side_by_side([runner, md_d], repeats)
     _, _, tot = runner()
     rows.append(dict(variant="dilute (fraction/100)", s_per_step=t / k,
                      jaxmd_s_per_step=tm / k, ratio=tm / t,
@@ -327,7 +227,7 @@ def _pieces(config, params, state, nbrs, k, repeats):
         jax.block_until_ready(pass_only(state.position, state.velocity, state.radius,
                                         nbrs.nl))
 
-    (t1, t2), _, _ = side_by_side([r1, r2], repeats)
+    (t1, t2), _, _ = common.side_by_side([r1, r2], repeats)
     return [dict(variant="piece: neighbour update only", s_per_step=t1 / k),
             dict(variant="piece: candidate pass + nonzero only", s_per_step=t2 / k)]
 

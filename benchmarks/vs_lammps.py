@@ -52,9 +52,10 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 import numpy as np  # noqa: E402
 
 import jaxcoh as jc  # noqa: E402
+from benchmarks import common  # noqa: E402
 from benchmarks import lammps_case as lc  # noqa: E402
 from benchmarks import throughput as tp  # noqa: E402
-from jaxcoh import initial, simulate  # noqa: E402
+from jaxcoh import simulate  # noqa: E402
 
 R = 0.5 * lc.DIAMETER
 SPEED = 0.1
@@ -73,7 +74,7 @@ def run(config, params, state, n_steps, chunk_steps, record_every):
     key = (config, chunk_steps, record_every)
     if key not in _RUNNERS:
         _RUNNERS[key] = simulate.Runner(config, chunk_steps, record_every)
-    return simulate.run(config, params, state, n_steps, nbrs=tp.allocate(config, state),
+    return simulate.run(config, params, state, n_steps, nbrs=common.allocate(config, state),
                         chunk_steps=chunk_steps, record_every=record_every,
                         progress=False, runner=_RUNNERS[key])
 
@@ -85,17 +86,9 @@ def params3(**kw):
 
 
 def box_case(n, dt, seed=0, **config_kw):
-    side = (n * math.pi * lc.DIAMETER**3 / 6.0 / 0.05) ** (1.0 / 3.0)
-    kw = dict(drag="stokes")
-    kw.update(config_kw)
-    config = jc.Config(dim=3, box=(side,) * 3, dt=dt, capacity=n, **kw)
-    params = params3()
-    rng = np.random.default_rng(seed)
-    radius = initial.monodisperse(n, lc.DIAMETER)
-    pos = initial.place(radius, config.box, rng)
-    vel = rng.normal(0.0, SPEED, (n, 3))
-    state = jc.init_state(config, params, pos, radius, velocity=vel, seed=seed)
-    return config, params, state
+    """The LAMMPS box for jaxcoh: N 1 um spheres at 5 % volume fraction, gravity."""
+    return common.tio2_box(3, n, dt=dt, fraction=0.05, speed=SPEED, seed=seed,
+                           params=params3(), **config_kw)
 
 
 # ------------------------------------------------------------------ jaxcoh accuracy
@@ -203,8 +196,8 @@ def jaxcoh_dt_scan(ladder, quick=False):
 def jaxcoh_box_runner(n, dt, k):
     """(compiled k-step thunk, compile s) for the jaxcoh box of N particles at dt."""
     config, params, state = box_case(n, dt)
-    nbrs = tp.allocate(config, state)
-    run = tp.jaxcoh_runner(config, params, state, nbrs, k)
+    nbrs = common.allocate(config, state)
+    run = common.rollout_runner(config, params, state, nbrs, k)
     t0 = time.perf_counter()
     run()
     return run, time.perf_counter() - t0
@@ -217,7 +210,7 @@ def box_speeds(n, lammps_dt, lsteps, jaxcoh_dt, k, repeats):
     lam, jts = [], []
     for _ in range(repeats):
         lam.append(lc.run_box(n, lammps_dt, lsteps))
-        jts.append(tp.timed(run))
+        jts.append(common.timed(run))
     t = statistics.median(jts)
     lam_wall = statistics.median([r["wall_s"] for r in lam])
     _, _, tot = run()
