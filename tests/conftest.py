@@ -3,8 +3,10 @@
 Compilation dominates the suite's time on a 2-core machine, so the tests use XLA's
 lowest backend optimisation level (numerics are unchanged: no fast-math) and JAX's
 persistent compilation cache, so that identical programs compile once per run. The
-bit-exact claims are rerun at the default level by tests/test_xla_default.py, and
-tests/test_float32.py runs the physics users rely on with x64 off.
+few long physics runs whose run time dominates are marked ``runtime_bound`` and
+compile at XLA's default level instead. The bit-exact claims are rerun at the default
+level by tests/test_xla_default.py, and tests/test_float32.py runs the physics users
+rely on with x64 off.
 """
 
 import contextlib
@@ -63,6 +65,25 @@ def _recording_compiles():
         yield compiles
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
+
+
+def pytest_configure(config):
+    config.addinivalue_line(
+        "markers", "runtime_bound: a long physics run whose run time, not its compile "
+        "time, dominates: jaxcoh's programs compile at XLA's default optimisation "
+        "level, as users run (the 2000-sphere dense box: 2.8x faster a step, 1.8x "
+        "slower to compile)")
+
+
+@pytest.fixture(autouse=True)
+def _xla_level_of_runtime_bound_tests(request, monkeypatch):
+    """Tests marked ``runtime_bound`` compile through :mod:`jaxcoh.compiling` (its
+    ``jit``, ``simulate.run``, ensembles) at XLA's default level (2)."""
+    if request.node.get_closest_marker("runtime_bound"):
+        from jaxcoh import compiling
+
+        monkeypatch.setitem(compiling.COMPILER_OPTIONS, "xla_backend_optimization_level",
+                            2)
 
 
 @pytest.fixture

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import jaxcoh as jc
-from jaxcoh import initial
+from jaxcoh import compiling, initial
 from jaxcoh import neighbors as nb
 from jaxcoh.simulate import rollout
 from jaxcoh.step import kinetic_energy, total_momentum
@@ -91,6 +91,7 @@ def test_vmap_over_params_equals_loop_and_no_recompile():
 
 
 # ---------------------------------------------------------------- dense random box
+@pytest.mark.runtime_bound
 def test_dense_box_invariants():
     """2-D, 2000 particles (area fraction 0.3), no gravity or drag, e = 0.9, 2000 steps:
     nobody leaves the box, momentum changes only by the wall impulses the step reports,
@@ -113,7 +114,7 @@ def test_dense_box_invariants():
 
     lst = jc.allocate(cfg, st)
     steps, every = 2000, 20
-    _, _, tot, (mom, wimp, ke, over, coll, status) = jax.jit(
+    _, _, tot, (mom, wimp, ke, over, coll, status) = compiling.jit(
         lambda s, l: rollout(jc.make_step(cfg), p, s, l, steps, every, observe)
     )(st, lst)
     mom, wimp, ke = np.asarray(mom), np.asarray(wimp), np.asarray(ke)
@@ -129,6 +130,7 @@ def test_dense_box_invariants():
     assert int(tot.overlaps) < 0.01 * int(tot.pair_collisions)
 
 
+@pytest.mark.runtime_bound
 def test_dense_box_stays_inside():
     n, dim = 1000, 3
     box = (0.5, 0.5, 0.5)
