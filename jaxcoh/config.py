@@ -68,9 +68,10 @@ class Config:
         touching packings. Overflow is a status bit (``run`` grows it).
       contact_capacity: size of the buffer of touching pairs that the resting-contact
         solvers, friction and the overlap projection work on; 0 picks the candidate
-        buffer's size (always enough). :func:`jaxcoh.simulate.run` sizes both
-        buffers from what the initial state needs (``sized``) and grows them on
-        overflow (a status bit).
+        buffer's size (always enough). :func:`jaxcoh.simulate.run` and
+        :func:`jaxcoh.ensemble.run` size both buffers from what the initial state
+        needs (``sized``; an ensemble's largest member) and grow them on overflow (a
+        status bit).
       rest_factor: a contact that persists from the step start and approaches slower
         than ``rest_factor * |a_n| * dt`` (a_n: the normal acceleration pressing it
         on) is resting: it is made inelastic and the pressing acceleration is carried

@@ -452,12 +452,18 @@ class Ensemble:
         capacity_multiplier: float | None = None,
         extra_capacity: int | None = None,
         progress: Callable[[dict], None] | bool | None = None,
+        size_buffers: bool = True,
     ) -> EnsembleResult:
         """Host driver: run every member ``n_steps`` steps; see :func:`run`.
 
         ``progress`` gets the dict :func:`jaxcoh.simulate.run` gives (steps,
         total_steps, time, rate in steps/s, eta in s, members); ``True`` prints it
-        with :func:`jaxcoh.simulate.print_progress`."""
+        with :func:`jaxcoh.simulate.print_progress`. ``size_buffers``: as in
+        :func:`jaxcoh.simulate.run`, automatic pair buffers (``pair_capacity`` /
+        ``contact_capacity`` = 0) are sized from what the batch's initial states
+        need (:func:`jaxcoh.simulate.sized`, the largest member) before the first
+        chunk compiles; the sized config is kept for later runs (and grows on
+        overflow either way)."""
         if progress is True:
             progress = simulate.print_progress()
         elif progress is False:
@@ -485,6 +491,15 @@ class Ensemble:
                             extra_capacity=extra)
         elif batch_size(nbrs) != size:
             raise ValueError(f"nbrs hold {batch_size(nbrs)} members, state {size}")
+
+        if size_buffers and not (config.pair_capacity and config.contact_capacity):
+            sized = [simulate.sized(config, p, s, n) for p, s, n in zip(
+                unstack(params), unstack(state), unstack(nbrs), strict=True)]
+            auto = {k: max(getattr(c, k) for c in sized)
+                    for k in ("pair_capacity", "contact_capacity")
+                    if not getattr(config, k)}
+            self._build(config.replace(**auto))
+            config = self.config
 
         padded = padded_size(size, self.n_devices)
         index = np.minimum(np.arange(padded), size - 1)  # repeat the last member

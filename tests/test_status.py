@@ -142,10 +142,11 @@ def test_second_run_with_an_equal_config_compiles_nothing(record_compiles):
 
 
 def test_ensemble_recovers_as_run_does_with_the_same_progress(record_compiles):
-    """simulate.run and ensemble.run share one chunk loop (jaxcoh.driver): a contact
-    overflow in the ensemble grows the buffer and repeats the chunk as run() does,
-    gives the roomy run's result, and reports progress with the same keys (which
-    print_progress reads)."""
+    """simulate.run and ensemble.run share one chunk loop (jaxcoh.driver): both size
+    the automatic candidate buffer from the initial state; a contact overflow in the
+    ensemble grows the buffer and repeats the chunk as run() does, gives the roomy
+    run's result, and reports progress with the same keys (which print_progress
+    reads)."""
     from jaxcoh import ensemble as en
 
     cfg = CFG.replace(contact_capacity=3)
@@ -164,6 +165,10 @@ def test_ensemble_recovers_as_run_does_with_the_same_progress(record_compiles):
     assert ens.reallocations[0].members == (0,)
     assert Status.CONTACT_OVERFLOW in ens.reallocations[0].statuses[0]
     assert ens.config.contact_capacity == 14 and int(ens.totals.status[0]) == 0
+    # Both size the automatic candidate buffer from the initial state alike.
+    assert cfg.pair_capacity == 0
+    assert ens.config.pair_capacity == jc.simulate.sized(
+        cfg, P, st, jc.allocate(cfg, st)).pair_capacity > 0
     np.testing.assert_allclose(np.asarray(ens.state.position[0]),
                                np.asarray(ref.state.position), rtol=0, atol=1e-15)
     # The cumulative frame counters run on across chunks (axis 1: members, frames).
