@@ -542,7 +542,11 @@ def windowed_problem(config: Config, params: Params, starts: ParticleState,
 
     mask = None
     if observable == "velocity_matched":
-        mask = Model(lambda p: (outputs(p)[1], outputs(p)[2]))
+        def matched(p):
+            _, m, status = outputs(p)
+            return m, status
+
+        mask = Model(matched)
 
     y = np.ravel(np.asarray(observed, float))
     x = np.asarray(times, float) if times is not None else np.arange(k, dtype=float)
