@@ -203,6 +203,28 @@ def test_lbfgs_reaches_the_closed_form_wall_estimate(record_compiles):
     assert bool(again.converged[again.best])
 
 
+def test_adam_reaches_the_closed_form_wall_estimate():
+    """The optax Adam route (notebook 03's second route) descends from e = 0.6 to the
+    closed-form least-squares e: within 0.1 % after its 300 steps (the rate decays
+    100x and there is no tolerance, so it runs them all; measured 2.6e-4)."""
+    v, y_obs, e_hat = _wall_data()
+    pr = cal.rebound_problem("wall", v, y_obs, 5e-6, sigma=0.002)
+    res = cal.fit(pr, jc.Params.tio2(2, restitution=0.6), ["e"], method="adam",
+                  max_steps=300, learning_rate=0.05, with_uncertainty=False)
+    assert res.estimate["restitution"] == pytest.approx(e_hat, rel=1e-3)
+    assert abs(res.estimate["restitution"] - 0.6) > 100 * abs(
+        res.estimate["restitution"] - e_hat)
+    hist = res.history[res.best]
+    assert np.isfinite(hist).sum() == 300 and hist[299] < 1e-3 * hist[0]
+    # The fit's residuals and Jacobian at its end (one pass) are those of the model:
+    # y = e v at the walls, so r = (e v - y) / sigma and dr/de = v / sigma.
+    e = res.estimate["restitution"]
+    np.testing.assert_allclose(res.residuals, (e * v - y_obs) / 0.002, rtol=1e-9,
+                               atol=1e-9)
+    de_dz = e * (1.0 - e)  # e is fitted as logit(e)
+    np.testing.assert_allclose(res.jacobian[:, 0], v / 0.002 * de_dz, rtol=1e-9)
+
+
 def test_cli_writes_report(tmp_path, capsys):
     truth = jc.Params.tio2(2, restitution=E_TRUE)
     v, y_obs, e_hat = _wall_data()

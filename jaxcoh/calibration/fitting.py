@@ -427,16 +427,18 @@ def _optax(problem, par, method, max_steps, learning_rate, tol, gtol, rtol, poli
         c0 = (jnp.zeros((), jnp.int32), z, state, jnp.asarray(jnp.inf, z.dtype),
               jnp.zeros((), bool), hist, jnp.zeros((), jnp.int32))
         k, z, _, _, done, hist, status = jax.lax.while_loop(cond, body, c0)
-        val, st = loss_fn(z, params)
-        converged = done & jnp.isfinite(val)
         code = jnp.asarray(optx.RESULTS.successful._value)
         if polish:  # LM from the optax end: its tolerances decide convergence
+            _, st = loss_fn(z, params)
             z, val, _, _, converged, code, st2, jac, r = _lm_loop(
                 _jacobian_fn(fn), z, params, polish, 1e-8, atol)
             st = st | st2
         else:
-            r, _ = fn(z, params)
-            jac = jax.jacfwd(lambda y: fn(y, params)[0])(z)
+            # The end's residuals, status and Jacobian in one pass of the model (one
+            # call site: each site is compiled apart).
+            r, st, jac = _value_and_jacfwd(fn)(z, params)
+            val = 0.5 * jnp.mean(r * r)
+            converged = done & jnp.isfinite(val)
         return z, val, hist, k, converged, code, status | st, jac, r
 
     return run_one
