@@ -244,10 +244,11 @@ def allocate(
     extra = 1 if extra_capacity is None else extra_capacity
     # The other members are allocated by the first list's own jax-md builder (its
     # ``update_fn`` with no previous list), so jax-md's jitted kernels compile once.
-    lists = [first] + [
-        dataclasses.replace(first, nl=first.nl.update_fn(s.position, None,
-                                                         extra_capacity=extra))
-        for s in members[1:]]
+    with nb.jax_md_quiet():
+        lists = [first] + [
+            dataclasses.replace(first, nl=first.nl.update_fn(s.position, None,
+                                                             extra_capacity=extra))
+            for s in members[1:]]
     return _pad_and_stack(config, members, lists, cutoff, skin, capacity_multiplier,
                           extra_capacity)
 

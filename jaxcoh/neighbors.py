@@ -13,8 +13,10 @@ walls, no periodic images).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -22,6 +24,24 @@ import numpy as np
 
 from jaxcoh.config import Config
 from jaxcoh.state import ParticleState
+
+
+@contextlib.contextmanager
+def jax_md_quiet():
+    """Silence jax-md's own int64 -> int32 scatter FutureWarning (host or trace time).
+
+    jax-md 0.2.29 scatters int64 indices into int32 arrays under x64 on its
+    no-cell-list path (``partition.py``: ``candidate_fn`` and
+    ``prune_neighbor_list_sparse`` call ``jnp.arange(N)`` without ``dtype=i32``; its
+    cell-list twin passes it). The indices are below N < 2**31, so the cast is exact;
+    the warning is about jax-md's code, which a user cannot act on, and it printed
+    twice in every float64 ``jaxcoh run``. Only that message is silenced, only around
+    the calls into jax-md.
+    """
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="scatter inputs have incompatible types",
+                                category=FutureWarning)
+        yield
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +70,8 @@ class Neighbors:
 
     def update(self, position: jax.Array) -> Neighbors:
         """Inside jit: refresh for new positions (rebuilds when needed)."""
-        return dataclasses.replace(self, nl=self.nl.update(position))
+        with jax_md_quiet():
+            return dataclasses.replace(self, nl=self.nl.update(position))
 
 
 jax.tree_util.register_dataclass(
@@ -111,7 +132,8 @@ def allocate(
     mult = capacity_multiplier or config.neighbor_capacity_multiplier
     fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
                       str(state.position.dtype))
-    nl = fn.allocate(state.position, extra_capacity=extra_capacity)
+    with jax_md_quiet():
+        nl = fn.allocate(state.position, extra_capacity=extra_capacity)
     # jax-md builds a fresh cell-list closure per allocation; reuse one per setting
     # so that a re-allocated list of the same shapes does not recompile the step.
     key = (fn, nl.cell_list_capacity, nl.max_occupancy)

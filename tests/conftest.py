@@ -67,14 +67,6 @@ def _recording_compiles():
         jax.monitoring.unregister_event_duration_listener(listen)
 
 
-def pytest_configure(config):
-    config.addinivalue_line(
-        "markers", "runtime_bound: a long physics run whose run time, not its compile "
-        "time, dominates: jaxcoh's programs compile at XLA's default optimisation "
-        "level, as users run (the 2000-sphere dense box: 2.8x faster a step, 1.8x "
-        "slower to compile)")
-
-
 @pytest.fixture(autouse=True)
 def _xla_level_of_runtime_bound_tests(request, monkeypatch):
     """Tests marked ``runtime_bound`` compile through :mod:`jaxcoh.compiling` (its

@@ -13,9 +13,6 @@ from jaxcoh import calibrate as cal
 from jaxcoh import contact
 from jaxcoh.simulate import rollout
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:scatter inputs have incompatible types:FutureWarning")
-
 E_TRUE = 0.83
 RADIUS = 0.5e-6  # 1 um TiO2: v_crit ~ 0.13 m/s at D_c = 0.4 nm (PHYSICS.md 11)
 SPEEDS = np.geomspace(0.25, 2.5, 6)  # m/s, all above v_crit: every pair rebounds

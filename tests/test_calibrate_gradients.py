@@ -14,9 +14,6 @@ import jaxcoh as jc
 from jaxcoh import calibrate as cal
 from jaxcoh.simulate import rollout
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:scatter inputs have incompatible types:FutureWarning")
-
 E_TRUE = 0.83
 
 

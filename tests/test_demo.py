@@ -9,9 +9,6 @@ import pytest
 
 from jaxcoh import cli, io
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:scatter inputs have incompatible types:FutureWarning")
-
 PNG = b"\x89PNG\r\n\x1a\n"
 FIGURES = ("trajectories.png", "height.png", "velocities.png", "collisions.png",
            "sizes.png")

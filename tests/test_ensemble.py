@@ -257,9 +257,6 @@ def test_padded_size(size, n_dev, want):
     assert en.padded_size(size, n_dev) == want
 
 
-# jax-md's prune_neighbor_list_sparse scatters int64 into int32 under x64 (a jax-md
-# FutureWarning, reported to the core; not this module's doing).
-@pytest.mark.filterwarnings("ignore:scatter inputs have incompatible types")
 def test_allocate_pads_members_to_a_shared_width():
     cfg = jc.Config(dim=2, box=(0.02, 0.02), dt=1e-4, capacity=8, drag="none")
     p = jc.Params.tio2(2, fluid_viscosity=0.0)

@@ -11,11 +11,6 @@ import pytest
 import jaxcoh as jc
 from jaxcoh import io, scenarios, simulate
 
-# jax-md's cell-list allocation warns under x64 (int64 -> int32 scatter); the tiny
-# cases here use all-pairs lists, but keep the suite robust to it.
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:scatter inputs have incompatible types:FutureWarning")
-
 SMALL = {
     "case": {"name": "small", "seed": 7},
     "box": {"size": [2e-4, 2e-4]},

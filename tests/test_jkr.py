@@ -28,9 +28,6 @@ import pytest
 import jaxcoh as jc
 from jaxcoh import cohesion
 
-pytestmark = pytest.mark.filterwarnings(
-    "ignore:scatter inputs have incompatible types:FutureWarning")
-
 RADIUS = 0.5e-6  # 1 um TiO2
 E_TRUE = 0.83
 RHO = 4230.0
