@@ -63,11 +63,13 @@ def _gather_update(owner, old, new_i, new_j):
     return jnp.where(mask, picked, old)
 
 
-def apply_pairs(config, law, params, path, b: Bodies, rows, cand, t_pair, acc_pair, owner,
-                t_abs, near_pair, tally: Tally):
-    """Apply the accepted pair events; bodies fly on from their time of impact."""
+def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_pair,
+                owner, t_abs, near_pair, tally: Tally):
+    """Apply the accepted pair events; bodies fly on from their time of impact.
+
+    ``ri``, ``rj``: the path rows of each candidate's two bodies (gathered once per
+    round, for the time of impact and here)."""
     pi, pj = cand.i, cand.j
-    ri, rj = take(rows, pi), take(rows, pj)
     t0 = jnp.maximum(ri["tp"], rj["tp"])
     t = jnp.where(acc_pair, t_pair, t0)
     xi, vi = path.at(ri, t - ri["tp"])
@@ -171,7 +173,8 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
                                  b.v_rest, box, dt)
     if with_pairs:
         pi, pj = cand.i, cand.j
-        t0, d0, d1, d2 = toi.relative_path(take(rows, pi), take(rows, pj))
+        ri, rj = take(rows, pi), take(rows, pj)
+        t0, d0, d1, d2 = toi.relative_path(ri, rj)
         reach = b.radius[pi] + b.radius[pj]
         smax = dt - t0
         s = toi.pair_toi(d0, d1, d2, reach, smax, b.v_rest[pi] + b.v_rest[pj], dt)
@@ -187,8 +190,8 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
 
         def pairs_on(args):
             b, tally = args
-            return apply_pairs(config, law, params, path, b, rows, cand, t_pair, acc_pair,
-                               owner, t_abs, near[0], tally)
+            return apply_pairs(config, law, params, path, b, ri, rj, cand, t_pair,
+                               acc_pair, owner, t_abs, near[0], tally)
 
         b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
     else:
