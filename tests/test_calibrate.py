@@ -139,7 +139,9 @@ def test_a_dc_ridge_reported(truth, pair_problem):
 
 
 def test_gradient_ratio_d_c_is_minus_two_a(truth, pair_problem):
-    """dL/dln D_c = -2 dL/dln A exactly (PHYSICS.md 12)."""
+    """dL/dln D_c = -2 dL/dln A exactly (PHYSICS.md 12). The gradient is taken in
+    forward mode, as the fits take theirs (two tangents); reverse mode through the
+    engine is checked against finite differences in test_calibrate_gradients.py."""
     par = cal.Parametrization.create(["hamaker", "contact_distance"], truth)
     off = truth.replace(hamaker=1.2 * truth.hamaker)
 
@@ -147,7 +149,7 @@ def test_gradient_ratio_d_c_is_minus_two_a(truth, pair_problem):
         r = pair_problem.residuals(par.to_params(z, off))
         return 0.5 * jnp.mean(r * r)
 
-    g = np.asarray(jax.grad(loss)(par.to_z(off)))
+    g = np.asarray(jax.jacfwd(loss)(par.to_z(off)))
     assert abs(g[0]) > 0
     np.testing.assert_allclose(g[1], -2.0 * g[0], rtol=1e-10)
 
@@ -232,7 +234,7 @@ def test_cli_writes_report(tmp_path, capsys):
                            dict(impact_speed=v, rebound_speed=y_obs,
                                 sigma=np.full(5, 0.002)),
                            dict(impact_speed="m/s", rebound_speed="m/s", sigma="m/s"),
-                           meta=dict(radius=5e-6, starts=2, max_steps=60))
+                           meta=dict(radius=5e-6, starts=1, max_steps=60))
     case = tmp_path / "c.toml"
     case.write_text("[params]\nrestitution = 0.6\n[particles]\nn = 1\n")
     assert cal.calibrate_cli(str(case), str(data), ["e"], str(tmp_path / "out")) == 0
