@@ -18,14 +18,19 @@ list is rebuilt, what its errors say) by overriding the hooks of :class:`Driver`
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import time as _time
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from jaxcoh.config import Config
 from jaxcoh.errors import Status
+from jaxcoh.state import ParticleState
+from jaxcoh.step import StepInfo
 
 #: Status bits that the host drivers recover from (regrow, repeat the chunk).
 REGROW_BITS = (Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL | Status.PAIR_OVERFLOW
@@ -130,20 +135,148 @@ class Frames:
                             *self.chunks)
 
 
+@dataclasses.dataclass
+class Allocation:
+    """How the current neighbour list was allocated (state and arguments), so a
+    resumed run rebuilds exactly the same list structure (static shapes).
+    ``batched``: an ensemble's list (:func:`jaxcoh.ensemble.allocate`)."""
+
+    state: ParticleState
+    kwargs: dict
+    batched: bool = False
+
+    def make(self, config: Config):
+        if self.batched:
+            from jaxcoh.ensemble import allocate
+        else:
+            from jaxcoh.neighbors import allocate
+        return allocate(config, self.state, **self.kwargs)
+
+
+_STATE_FIELDS = [f.name for f in dataclasses.fields(ParticleState)]
+
+
+def save_checkpoint(path, config, state, nbrs, total, frames, chunk, alloc, reallocs):
+    """Write a checkpoint atomically (``path`` is replaced only when complete): the
+    state, the neighbour list, the totals and the frames so far (host arrays; an
+    ensemble's with their member axis)."""
+    arrays = {}
+    for name in _STATE_FIELDS:
+        arrays["state/" + name] = np.asarray(getattr(state, name))
+        arrays["alloc_state/" + name] = np.asarray(getattr(alloc.state, name))
+    for i, leaf in enumerate(jax.tree.leaves(nbrs)):
+        arrays[f"nbrs/{i}"] = np.asarray(leaf)
+    for f in dataclasses.fields(StepInfo):
+        arrays["total/" + f.name] = np.asarray(getattr(total, f.name))
+    for key, v in frames.items():
+        arrays["frames/" + key] = np.asarray(v)
+    meta = dict(chunk=chunk, reallocations=reallocs, pair_capacity=config.pair_capacity,
+                contact_capacity=config.contact_capacity, alloc_kwargs=alloc.kwargs,
+                batched=alloc.batched, n_nbrs_leaves=len(jax.tree.leaves(nbrs)))
+    arrays["meta"] = np.asarray(json.dumps(meta))
+    tmp = str(path) + ".tmp.npz"
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path, config, state_like) -> dict:
+    """Read :func:`save_checkpoint`'s file; the list is rebuilt from its allocation
+    and filled with the saved arrays (a mismatch is a readable error)."""
+    with np.load(path) as z:
+        meta = json.loads(str(z["meta"]))
+
+        def st(prefix):
+            return ParticleState(**{
+                n: jnp.asarray(z[prefix + n], dtype=getattr(state_like, n).dtype)
+                for n in _STATE_FIELDS})
+
+        state = st("state/")
+        alloc = Allocation(st("alloc_state/"), meta["alloc_kwargs"],
+                           meta.get("batched", False))
+        cfg = config.replace(pair_capacity=meta["pair_capacity"],
+                             contact_capacity=meta.get("contact_capacity", 0))
+        fresh = alloc.make(cfg)
+        leaves, treedef = jax.tree.flatten(fresh)
+        saved = [z[f"nbrs/{i}"] for i in range(meta["n_nbrs_leaves"])]
+        if len(saved) != len(leaves) or any(
+                np.shape(a) != np.shape(b) for a, b in zip(saved, leaves, strict=True)):
+            raise ValueError(f"checkpoint {str(path)!r} does not match this "
+                             "simulation's neighbour list; delete it to start afresh")
+        nbrs = jax.tree.unflatten(treedef, [
+            jnp.asarray(a, dtype=b.dtype) for a, b in zip(saved, leaves, strict=True)])
+        total = StepInfo(**{f.name: jnp.asarray(z["total/" + f.name])
+                            for f in dataclasses.fields(StepInfo)})
+        frames = {k[len("frames/"):]: z[k] for k in z.files if k.startswith("frames/")}
+    return dict(state=state, nbrs=nbrs, total=total, chunk=meta["chunk"], alloc=alloc,
+                reallocations=meta["reallocations"], frames=frames,
+                pair_capacity=meta["pair_capacity"],
+                contact_capacity=meta.get("contact_capacity", 0))
+
+
 class Driver:
-    """The chunk loop (:meth:`loop`); a driver overrides the hooks below it."""
+    """The chunk loop (:meth:`loop`) and checkpoints (every ``checkpoint_every``
+    chunks to ``checkpoint_path``; :meth:`resume`); a driver overrides the hooks
+    below them."""
 
     frame_axis = 0
 
     def __init__(self, chunk_steps: int, max_reallocations: int,
-                 progress: Callable[[dict], None] | None):
+                 progress: Callable[[dict], None] | None, checkpoint_every: int = 0,
+                 checkpoint_path=None):
         self.chunk_steps = chunk_steps
         self.max_reallocations = max_reallocations
         self.progress = progress
+        self.checkpoint_every, self.checkpoint_path = checkpoint_every, checkpoint_path
         self.reallocations: list[Reallocation] = []
         self.n_reallocations = 0
         self.total = None
         self.frames = Frames(self.frame_axis)
+        self.alloc: Allocation | None = None
+        self.config: Config | None = None
+
+    # ------------------------------------------------------------ checkpoints
+    def resume(self, ck: dict) -> int:
+        """Continue from a loaded checkpoint (:func:`load_checkpoint`); returns its
+        chunk index."""
+        saved = dict(pair_capacity=ck["pair_capacity"],
+                     contact_capacity=ck["contact_capacity"])
+        if self.config.replace(**saved) != self.config:
+            self.rebuild(self.config.replace(**saved))
+        self.alloc, self.n_reallocations = ck["alloc"], ck["reallocations"]
+        frames = dict(ck["frames"])
+        for key in list(frames):
+            if key.startswith("_base_"):
+                self.frames.offsets[key[len("_base_"):]] = frames.pop(key)
+        if frames:
+            self.frames.chunks.append(frames)
+        self.restore(ck["state"], ck["nbrs"], ck["total"])
+        return ck["chunk"]
+
+    def after_chunk(self, k: int, n_chunks: int) -> None:
+        """After chunk ``k`` (1-based) was accepted: the checkpoint, when due."""
+        if not (self.checkpoint_every and k % self.checkpoint_every == 0
+                and k < n_chunks):
+            return
+        if self.alloc is None:
+            raise ValueError("checkpoints need run() to allocate the neighbour list "
+                             "(pass nbrs=None)")
+        frames = dict(self.frames.joined())
+        frames.update({"_base_" + key: v for key, v in self.frames.offsets.items()})
+        state, nbrs, total = self.snapshot()
+        save_checkpoint(self.checkpoint_path, self.config, state, nbrs, total, frames, k,
+                        self.alloc, self.n_reallocations)
+
+    def snapshot(self):
+        """The current (state, nbrs, totals) as they are saved."""
+        raise NotImplementedError
+
+    def restore(self, state, nbrs, total) -> None:
+        """Make a checkpoint's (state, nbrs, totals) current."""
+        raise NotImplementedError
+
+    def rebuild(self, config: Config) -> None:
+        """Recompile the chunk for ``config`` (grown buffers)."""
+        raise NotImplementedError
 
     # ------------------------------------------------------------------ hooks
     def advance(self):
@@ -178,9 +311,6 @@ class Driver:
 
     def members(self) -> int:
         return 1
-
-    def after_chunk(self, k: int, n_chunks: int) -> None:
-        """Called after chunk ``k`` (1-based) was accepted (checkpoints)."""
 
     def describe(self, bad: np.ndarray, flags: tuple[Status, ...]) -> str:
         from jaxcoh.errors import describe_status

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import os
 from collections.abc import Callable, Sequence
 
 import jax
@@ -454,6 +455,9 @@ class Ensemble:
         extra_capacity: int | None = None,
         progress: Callable[[dict], None] | bool | None = None,
         size_buffers: bool = True,
+        checkpoint_every: int = 0,
+        checkpoint_path=None,
+        resume: bool = False,
     ) -> EnsembleResult:
         """Host driver: run every member ``n_steps`` steps; see :func:`run`.
 
@@ -464,7 +468,11 @@ class Ensemble:
         ``contact_capacity`` = 0) are sized from what the batch's initial states
         need (:func:`jaxcoh.simulate.sized`, the largest member) before the first
         chunk compiles; the sized config is kept for later runs (and grows on
-        overflow either way)."""
+        overflow either way). ``checkpoint_every``, ``checkpoint_path``, ``resume``:
+        as in :func:`jaxcoh.simulate.run` (the whole batch in one file; the resumed
+        run is bit-identical to the uninterrupted one)."""
+        if (checkpoint_every or resume) and checkpoint_path is None:
+            raise ValueError("checkpoint_every / resume need a checkpoint_path")
         if progress is True:
             progress = simulate.print_progress()
         elif progress is False:
@@ -487,9 +495,12 @@ class Ensemble:
             raise ValueError(f"n_steps={n_steps} must be >= 0")
         config = self.config
         mult, extra = capacity_multiplier, extra_capacity
+        alloc = None  # a caller's list: resumable only through its own arrays
         if nbrs is None:
-            nbrs = allocate(config, state, capacity_multiplier=mult,
-                            extra_capacity=extra)
+            alloc = driver.Allocation(
+                jax.tree.map(_host, state),
+                dict(capacity_multiplier=mult, extra_capacity=extra), batched=True)
+            nbrs = alloc.make(config)
         elif batch_size(nbrs) != size:
             raise ValueError(f"nbrs hold {batch_size(nbrs)} members, state {size}")
 
@@ -511,8 +522,12 @@ class Ensemble:
         p_dev = to_mesh(params)
         n_chunks = -(-n_steps // self.chunk_steps)
         drv = _EnsembleDriver(self, p_dev, to_mesh(state), nbrs, to_mesh, size, mult,
-                              progress, max_reallocations)
-        wall = drv.loop(0, n_chunks)
+                              progress, max_reallocations, alloc, checkpoint_every,
+                              checkpoint_path)
+        k = 0
+        if resume and checkpoint_path is not None and os.path.exists(checkpoint_path):
+            k = drv.resume(driver.load_checkpoint(checkpoint_path, config, state))
+        wall = drv.loop(k, n_chunks)
         config, s_dev, n_dev, total = self.config, drv.s_dev, drv.n_dev, drv.total
         if total is None:
             total = jax.tree.map(
@@ -541,11 +556,28 @@ class _EnsembleDriver(driver.Driver):
     frame_axis = 1
 
     def __init__(self, ens, p_dev, s_dev, nbrs, to_mesh, size, mult, progress,
-                 max_reallocations):
-        super().__init__(ens.chunk_steps, max_reallocations, progress)
+                 max_reallocations, alloc, checkpoint_every, checkpoint_path):
+        super().__init__(ens.chunk_steps, max_reallocations, progress,
+                         checkpoint_every, checkpoint_path)
         self.ens, self.p_dev, self.s_dev = ens, p_dev, s_dev
         self.nbrs, self.n_dev, self.to_mesh = nbrs, to_mesh(nbrs), to_mesh
-        self.size, self.mult = size, mult
+        self.size, self.mult, self.alloc, self.config = size, mult, alloc, ens.config
+
+    def rebuild(self, config):
+        self.ens._build(config)
+        self.config = self.ens.config
+
+    def _members(self, tree):
+        return _take(jax.tree.map(_host, tree), np.arange(self.size))
+
+    def snapshot(self):
+        return (self._members(self.s_dev), self._members(self.n_dev),
+                self._members(self.total))
+
+    def restore(self, state, nbrs, total):
+        self.nbrs = nbrs
+        self.s_dev, self.n_dev = self.to_mesh(state), self.to_mesh(nbrs)
+        self.total = self.to_mesh(total)
 
     def advance(self):
         s, n, tot, rec = self.ens.chunk(self.p_dev, self.s_dev, self.n_dev)
@@ -562,10 +594,13 @@ class _EnsembleDriver(driver.Driver):
             int(_host(tot.contacts)[: self.size].max()), self.nbrs.cutoff,
             lambda: max(nb.required_cutoff(config, s) for s in unstack(host_state)))
         if grow.config != config:
-            self.ens._build(grow.config)
+            self.rebuild(grow.config)
         if grow.relist:
-            self.nbrs = allocate(self.ens.config, host_state, capacity_multiplier=self.mult,
-                                 **nb.grow_kwargs(config, self.nbrs, grow.need_cutoff))
+            self.alloc = driver.Allocation(
+                host_state, dict(capacity_multiplier=self.mult,
+                                 **nb.grow_kwargs(config, self.nbrs, grow.need_cutoff)),
+                batched=True)
+            self.nbrs = self.alloc.make(self.config)
             self.n_dev = self.to_mesh(self.nbrs)
 
     def describe(self, bad, flags):

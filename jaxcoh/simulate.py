@@ -18,7 +18,6 @@ import time as _time
 from collections.abc import Callable
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from jaxcoh import compiling, driver
@@ -264,7 +263,7 @@ def run(
     elif progress is False:
         progress = None
     if nbrs is None:
-        alloc = _Allocation(state, {})
+        alloc = driver.Allocation(state, {})
         nbrs = alloc.make(config)
     else:
         alloc = None  # a caller's list: resumable only through its own arrays
@@ -279,7 +278,7 @@ def run(
                      max_reallocations, checkpoint_every, checkpoint_path)
     k = 0
     if resume and checkpoint_path is not None and _exists(checkpoint_path):
-        k = drv.resume(_load_checkpoint(checkpoint_path, config, state))
+        k = drv.resume(driver.load_checkpoint(checkpoint_path, config, state))
     wall = drv.loop(k, n_chunks)
     return RunResult(state=drv.state, nbrs=drv.nbrs, frames=drv.frames.joined(),
                      totals=drv.total, steps=n_chunks * drv.runner.chunk_steps,
@@ -291,31 +290,21 @@ class _RunDriver(driver.Driver):
 
     def __init__(self, config, runner, params, state, nbrs, alloc, progress,
                  max_reallocations, checkpoint_every, checkpoint_path):
-        super().__init__(runner.chunk_steps, max_reallocations, progress)
+        super().__init__(runner.chunk_steps, max_reallocations, progress,
+                         checkpoint_every, checkpoint_path)
         self.config, self.runner, self.params = config, runner, params
         self.state, self.nbrs, self.alloc = state, nbrs, alloc
-        self.checkpoint_every, self.checkpoint_path = checkpoint_every, checkpoint_path
 
-    def resume(self, ck) -> int:
-        """Continue from a loaded checkpoint; returns its chunk index."""
-        saved = dict(pair_capacity=ck["pair_capacity"],
-                     contact_capacity=ck["contact_capacity"])
-        if self.config.replace(**saved) != self.config:
-            self._rebuild(self.config.replace(**saved))
-        self.state, self.nbrs, self.total = ck["state"], ck["nbrs"], ck["total"]
-        self.alloc, self.n_reallocations = ck["alloc"], ck["reallocations"]
-        frames = dict(ck["frames"])
-        for key in list(frames):
-            if key.startswith("_base_"):
-                self.frames.offsets[key[len("_base_"):]] = frames.pop(key)
-        if frames:
-            self.frames.chunks.append(frames)
-        return ck["chunk"]
-
-    def _rebuild(self, config):
+    def rebuild(self, config):
         self.config = config
         r = self.runner
         self.runner = Runner.get(config, r.chunk_steps, r.record_every, r.observe)
+
+    def snapshot(self):
+        return self.state, self.nbrs, self.total
+
+    def restore(self, state, nbrs, total):
+        self.state, self.nbrs, self.total = state, nbrs, total
 
     def advance(self):
         s, n, tot, rec = self.runner.chunk(self.params, self.state, self.nbrs)
@@ -329,10 +318,10 @@ class _RunDriver(driver.Driver):
                                self.nbrs.cutoff,
                                lambda: nb.required_cutoff(self.config, self.state))
         if grow.config != self.config:
-            self._rebuild(grow.config)
+            self.rebuild(grow.config)
         if grow.relist:
-            self.alloc = _Allocation.grown(self.config, self.state, self.nbrs,
-                                           grow.need_cutoff)
+            self.alloc = driver.Allocation(
+                self.state, nb.grow_kwargs(self.config, self.nbrs, grow.need_cutoff))
             self.nbrs = self.alloc.make(self.config)
 
     def overflow_error(self, message, bad, flags):
@@ -346,16 +335,6 @@ class _RunDriver(driver.Driver):
 
     def sim_time(self):
         return float(self.state.time)
-
-    def after_chunk(self, k, n_chunks):
-        if self.checkpoint_every and k % self.checkpoint_every == 0 and k < n_chunks:
-            if self.alloc is None:
-                raise ValueError("checkpoints need run() to allocate the neighbour "
-                                 "list (pass nbrs=None)")
-            frames = dict(self.frames.joined())
-            frames.update({"_base_" + key: v for key, v in self.frames.offsets.items()})
-            _save_checkpoint(self.checkpoint_path, self.config, self.state, self.nbrs,
-                             self.total, frames, k, self.alloc, self.n_reallocations)
 
 
 def print_progress(stream=None, min_interval: float = 0.5) -> Callable[[dict], None]:
@@ -384,87 +363,10 @@ def print_progress(stream=None, min_interval: float = 0.5) -> Callable[[dict], N
     return show
 
 
-@dataclasses.dataclass
-class _Allocation:
-    """How the current neighbour list was allocated (state and arguments), so a
-    resumed run rebuilds exactly the same list structure (static shapes)."""
-
-    state: ParticleState
-    kwargs: dict
-
-    def make(self, config: Config) -> nb.Neighbors:
-        return nb.allocate(config, self.state, **self.kwargs)
-
-    @classmethod
-    def grown(cls, config, state, nbrs, need_cutoff=None) -> _Allocation:
-        """The arguments :func:`jaxcoh.neighbors.grow` uses (mirrored here)."""
-        return cls(state, nb.grow_kwargs(config, nbrs, need_cutoff))
-
-
-_STATE_FIELDS = [f.name for f in dataclasses.fields(ParticleState)]
-
-
 def _exists(path) -> bool:
     import os
 
     return os.path.exists(path)
-
-
-def _save_checkpoint(path, config, state, nbrs, total, frames, chunk, alloc, reallocs):
-    """Write a checkpoint atomically (``path`` is replaced only when complete)."""
-    import json
-    import os
-
-    arrays = {}
-    for name in _STATE_FIELDS:
-        arrays["state/" + name] = np.asarray(getattr(state, name))
-        arrays["alloc_state/" + name] = np.asarray(getattr(alloc.state, name))
-    for i, leaf in enumerate(jax.tree.leaves(nbrs)):
-        arrays[f"nbrs/{i}"] = np.asarray(leaf)
-    for f in dataclasses.fields(StepInfo):
-        arrays["total/" + f.name] = np.asarray(getattr(total, f.name))
-    for key, v in frames.items():
-        arrays["frames/" + key] = np.asarray(v)
-    meta = dict(chunk=chunk, reallocations=reallocs, pair_capacity=config.pair_capacity,
-                contact_capacity=config.contact_capacity,
-                alloc_kwargs=alloc.kwargs, n_nbrs_leaves=len(jax.tree.leaves(nbrs)))
-    arrays["meta"] = np.asarray(json.dumps(meta))
-    tmp = str(path) + ".tmp.npz"
-    np.savez(tmp, **arrays)
-    os.replace(tmp, path)
-
-
-def _load_checkpoint(path, config, state_like):
-    import json
-
-    with np.load(path) as z:
-        meta = json.loads(str(z["meta"]))
-
-        def st(prefix):
-            return ParticleState(**{
-                n: jnp.asarray(z[prefix + n], dtype=getattr(state_like, n).dtype)
-                for n in _STATE_FIELDS})
-
-        state = st("state/")
-        alloc = _Allocation(st("alloc_state/"), meta["alloc_kwargs"])
-        cfg = config.replace(pair_capacity=meta["pair_capacity"],
-                             contact_capacity=meta.get("contact_capacity", 0))
-        fresh = alloc.make(cfg)
-        leaves, treedef = jax.tree.flatten(fresh)
-        saved = [z[f"nbrs/{i}"] for i in range(meta["n_nbrs_leaves"])]
-        if len(saved) != len(leaves) or any(
-                np.shape(a) != np.shape(b) for a, b in zip(saved, leaves, strict=True)):
-            raise ValueError(f"checkpoint {str(path)!r} does not match this "
-                             "simulation's neighbour list; delete it to start afresh")
-        nbrs = jax.tree.unflatten(treedef, [
-            jnp.asarray(a, dtype=b.dtype) for a, b in zip(saved, leaves, strict=True)])
-        total = StepInfo(**{f.name: jnp.asarray(z["total/" + f.name])
-                            for f in dataclasses.fields(StepInfo)})
-        frames = {k[len("frames/"):]: z[k] for k in z.files if k.startswith("frames/")}
-    return dict(state=state, nbrs=nbrs, total=total, chunk=meta["chunk"], alloc=alloc,
-                reallocations=meta["reallocations"], frames=frames,
-                pair_capacity=meta["pair_capacity"],
-                contact_capacity=meta.get("contact_capacity", 0))
 
 
 def _raise_state_error(status: Status, state: ParticleState, step: int):

@@ -1,6 +1,8 @@
 """Every status bit has a test that sets it and one that does not; the host driver
 turns bits into typed errors or recovers (neighbour growth)."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -205,3 +207,41 @@ def test_one_regrowth_rule():
     assert g.need_cutoff == pytest.approx(0.15)
     g = driver.regrowth(cfg, Status.NEIGHBOR_OVERFLOW, 0, 0, 0.06, lambda: 1 / 0)
     assert g.relist and g.need_cutoff is None
+
+
+def test_ensemble_checkpoint_resume_is_bit_identical(tmp_path):
+    """Checkpoints are the shared driver's: an ensemble interrupted after 2 of 4
+    chunks and resumed from its file ends bit for bit as the uninterrupted run
+    (state, cumulative frames, totals), as simulate.run's does (tests/test_io.py)."""
+    from jaxcoh import ensemble as en
+
+    rng = np.random.default_rng(4)
+    members = [jc.init_state(CFG, P, SPREAD, R, velocity=rng.normal(0, 3.0, (8, 2)),
+                             seed=i) for i in range(2)]
+    states = en.stack(members)
+    params = en.sweep(P, restitution=[0.9, 0.5])
+    ens = en.Ensemble(CFG, chunk_steps=10, record_every=5,
+                      observe=jc.simulate.default_observe, devices=jax.devices()[:1])
+    ck = tmp_path / "ens.npz"
+    full = ens.run(params, states, 40, checkpoint_every=2, checkpoint_path=ck)
+    with np.load(ck) as z:
+        assert json.loads(str(z["meta"]))["chunk"] == 2
+        assert z["state/position"].shape == (2, 8, 2)
+    resumed = ens.run(params, states, 40, checkpoint_path=ck, resume=True)
+    for f in ("position", "velocity", "spin", "alive", "time"):
+        np.testing.assert_array_equal(np.asarray(getattr(full.state, f)),
+                                      np.asarray(getattr(resumed.state, f)), f)
+    assert set(full.frames) == set(resumed.frames)
+    for key in full.frames:
+        np.testing.assert_array_equal(full.frames[key], resumed.frames[key], key)
+    for name in ("pair_collisions", "wall_collisions", "cohesive_impulse"):
+        np.testing.assert_array_equal(np.asarray(getattr(full.totals, name)),
+                                      np.asarray(getattr(resumed.totals, name)), name)
+    events = (np.asarray(full.totals.pair_collisions)
+              + np.asarray(full.totals.wall_collisions))
+    assert np.all(events > 0) and np.asarray(full.totals.pair_collisions).sum() > 0
+    assert full.frames["collisions"].shape == (2, 8)
+    np.testing.assert_array_equal(full.frames["collisions"][:, -1],
+                                  np.asarray(full.totals.pair_collisions))
+    with pytest.raises(ValueError, match="checkpoint_path"):
+        ens.run(params, states, 40, checkpoint_every=2)
