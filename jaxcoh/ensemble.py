@@ -679,7 +679,8 @@ def run(
         :class:`Ensemble`.
       ensemble: reuse a compiled :class:`Ensemble` (ignores the six above).
       **kwargs: ``max_reallocations``, ``validate``, ``capacity_multiplier``,
-        ``extra_capacity``, ``progress`` of :meth:`Ensemble.run`.
+        ``extra_capacity``, ``progress``, ``size_buffers``, ``checkpoint_every``,
+        ``checkpoint_path``, ``resume`` of :meth:`Ensemble.run`.
 
     Returns:
       :class:`EnsembleResult`.
