@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcoh.config import Config
-from jaxcoh.errors import Status
+from jaxcoh.errors import Status, describe_status
 from jaxcoh.state import ParticleState
 from jaxcoh.step import StepInfo
 
@@ -213,6 +213,12 @@ def load_checkpoint(path, config, state_like) -> dict:
                 contact_capacity=meta.get("contact_capacity", 0))
 
 
+def check_checkpoint_args(checkpoint_every: int, checkpoint_path, resume: bool) -> None:
+    """Both drivers' check, before any work: checkpoints need a path."""
+    if (checkpoint_every or resume) and checkpoint_path is None:
+        raise ValueError("checkpoint_every / resume need a checkpoint_path")
+
+
 class Driver:
     """The chunk loop (:meth:`loop`) and checkpoints (every ``checkpoint_every``
     chunks to ``checkpoint_path``; :meth:`resume`); a driver overrides the hooks
@@ -235,6 +241,14 @@ class Driver:
         self.config: Config | None = None
 
     # ------------------------------------------------------------ checkpoints
+    def start(self, resume: bool, state_like) -> int:
+        """The chunk to start from: the checkpoint's when ``resume`` and its file
+        exists (loaded and made current), else 0."""
+        path = self.checkpoint_path
+        if not (resume and path is not None and os.path.exists(path)):
+            return 0
+        return self.resume(load_checkpoint(path, self.config, state_like))
+
     def resume(self, ck: dict) -> int:
         """Continue from a loaded checkpoint (:func:`load_checkpoint`); returns its
         chunk index."""
@@ -313,8 +327,6 @@ class Driver:
         return 1
 
     def describe(self, bad: np.ndarray, flags: tuple[Status, ...]) -> str:
-        from jaxcoh.errors import describe_status
-
         return "; ".join(describe_status(f) for f in flags)
 
     # ------------------------------------------------------------------ loop

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import os
 from collections.abc import Callable, Sequence
 
 import jax
@@ -471,12 +470,8 @@ class Ensemble:
         overflow either way). ``checkpoint_every``, ``checkpoint_path``, ``resume``:
         as in :func:`jaxcoh.simulate.run` (the whole batch in one file; the resumed
         run is bit-identical to the uninterrupted one)."""
-        if (checkpoint_every or resume) and checkpoint_path is None:
-            raise ValueError("checkpoint_every / resume need a checkpoint_path")
-        if progress is True:
-            progress = simulate.print_progress()
-        elif progress is False:
-            progress = None
+        driver.check_checkpoint_args(checkpoint_every, checkpoint_path, resume)
+        progress = simulate.progress_callback(progress)
         size = batch_size(state)
         if not is_batched_params(params):
             if validate:
@@ -524,10 +519,7 @@ class Ensemble:
         drv = _EnsembleDriver(self, p_dev, to_mesh(state), nbrs, to_mesh, size, mult,
                               progress, max_reallocations, alloc, checkpoint_every,
                               checkpoint_path)
-        k = 0
-        if resume and checkpoint_path is not None and os.path.exists(checkpoint_path):
-            k = drv.resume(driver.load_checkpoint(checkpoint_path, config, state))
-        wall = drv.loop(k, n_chunks)
+        wall = drv.loop(drv.start(resume, state), n_chunks)
         config, s_dev, n_dev, total = self.config, drv.s_dev, drv.n_dev, drv.total
         if total is None:
             total = jax.tree.map(
@@ -587,8 +579,8 @@ class _EnsembleDriver(driver.Driver):
         return _host(tot.status)[: self.size]
 
     def regrow(self, status, tot):
-        config = self.ens.config
-        host_state = _take(jax.tree.map(_host, self.s_dev), np.arange(self.size))
+        config = self.config
+        host_state = self._members(self.s_dev)
         grow = driver.regrowth(
             config, status, int(_host(tot.candidates)[: self.size].max()),
             int(_host(tot.contacts)[: self.size].max()), self.nbrs.cutoff,

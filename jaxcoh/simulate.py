@@ -256,12 +256,8 @@ def run(
         params.validate()
     if n_steps < 0:
         raise ValueError(f"n_steps={n_steps} must be >= 0")
-    if (checkpoint_every or resume) and checkpoint_path is None:
-        raise ValueError("checkpoint_every / resume need a checkpoint_path")
-    if progress is True:
-        progress = print_progress()
-    elif progress is False:
-        progress = None
+    driver.check_checkpoint_args(checkpoint_every, checkpoint_path, resume)
+    progress = progress_callback(progress)
     if nbrs is None:
         alloc = driver.Allocation(state, {})
         nbrs = alloc.make(config)
@@ -276,10 +272,7 @@ def run(
     n_chunks = -(-n_steps // runner.chunk_steps)
     drv = _RunDriver(config, runner, params, state, nbrs, alloc, progress,
                      max_reallocations, checkpoint_every, checkpoint_path)
-    k = 0
-    if resume and checkpoint_path is not None and _exists(checkpoint_path):
-        k = drv.resume(driver.load_checkpoint(checkpoint_path, config, state))
-    wall = drv.loop(k, n_chunks)
+    wall = drv.loop(drv.start(resume, state), n_chunks)
     return RunResult(state=drv.state, nbrs=drv.nbrs, frames=drv.frames.joined(),
                      totals=drv.total, steps=n_chunks * drv.runner.chunk_steps,
                      wall_time=wall, reallocations=drv.n_reallocations)
@@ -337,6 +330,14 @@ class _RunDriver(driver.Driver):
         return float(self.state.time)
 
 
+def progress_callback(progress) -> Callable[[dict], None] | None:
+    """A driver's ``progress`` argument as a callback: ``True`` is
+    :func:`print_progress`, ``False`` or None is none."""
+    if progress is True:
+        return print_progress()
+    return progress or None
+
+
 def print_progress(stream=None, min_interval: float = 0.5) -> Callable[[dict], None]:
     """A ``progress`` callback printing one updating line: steps, simulated time,
     rate and ETA (to ``stream``, default stderr); for :func:`run` and
@@ -361,12 +362,6 @@ def print_progress(stream=None, min_interval: float = 0.5) -> Callable[[dict], N
         stream.flush()
 
     return show
-
-
-def _exists(path) -> bool:
-    import os
-
-    return os.path.exists(path)
 
 
 def _raise_state_error(status: Status, state: ParticleState, step: int):
