@@ -16,6 +16,10 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import functools
+import importlib
+import importlib.util
+import sys
+import types
 import warnings
 
 import jax
@@ -42,6 +46,39 @@ def jax_md_quiet():
         warnings.filterwarnings("ignore", message="scatter inputs have incompatible types",
                                 category=FutureWarning)
         yield
+
+
+def jax_md_modules():
+    """jax-md's ``partition`` and ``space`` modules, without the rest of jax-md.
+
+    ``import jax_md`` runs the package's ``__init__``, which imports all of jax-md:
+    its ``energy`` pulls ``nn`` -> e3nn-jax -> scipy.signal and sympy, and
+    ``rigid_body`` builds tables at import. That costs about 6 s of CPU (``python
+    -X importtime``: 6.6 s of the 7.7 s of ``python -c 'import jax_md'`` on the
+    2-core box), on every ``jaxcoh run``, notebook kernel and worker. jaxcoh needs
+    two of its modules, whose own imports are ``space``, ``util``, ``dataclasses``
+    and jraph. So while they load, a bare package object stands in for ``jax_md``
+    (same ``__path__``, so the same files); it is removed after. A later
+    ``import jax_md`` (benchmarks, user code) then runs the real ``__init__``, which
+    finds these submodules in ``sys.modules`` and reuses them: one
+    ``jax_md.partition`` in the process either way. When jax-md is already imported
+    its modules are used as they are.
+    """
+    if "jax_md" not in sys.modules:
+        spec = importlib.util.find_spec("jax_md")
+        if spec is not None and spec.submodule_search_locations:
+            stub = types.ModuleType("jax_md")
+            stub.__path__ = list(spec.submodule_search_locations)
+            sys.modules["jax_md"] = stub
+            try:
+                importlib.import_module("jax_md.partition")
+                importlib.import_module("jax_md.space")
+            finally:
+                if sys.modules.get("jax_md") is stub:
+                    del sys.modules["jax_md"]
+    partition = importlib.import_module("jax_md.partition")
+    space = importlib.import_module("jax_md.space")
+    return partition, space
 
 
 @dataclasses.dataclass(frozen=True)
@@ -151,7 +188,7 @@ SMALL = 64
 def _neighbor_fn(box, cutoff, skin, mult, use_cells, dtype):
     """One jax-md neighbour function per setting, so that re-allocating a list of the
     same shape reuses its update function and does not recompile the step."""
-    from jax_md import partition, space  # 10 s to import: only where a run starts
+    partition, space = jax_md_modules()  # imported only where a run starts
 
     displacement, _ = space.free()
     return partition.neighbor_list(

@@ -280,7 +280,8 @@ for argv in ARGVS:
     except SystemExit as e:  # --help
         codes.append(e.code)
 print("CODES", codes)
-print("LOADED", sorted(m for m in ("jax", "jax_md", "jaxlib") if m in sys.modules))
+print("LOADED", sorted({m.split(".")[0] for m in sys.modules}
+                      & {"jax", "jax_md", "jaxlib"}))
 """
 
 
@@ -335,3 +336,38 @@ def saved_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("saved") / "run"
     io.save_run(out, result, config, params)
     return str(out)
+
+
+_LEAN = r"""
+import sys
+import numpy as np
+import jaxcoh as jc
+cfg = jc.Config(dim=2, box=(1e-3, 1e-3), dt=1e-4, capacity=4)
+p = jc.Params.tio2(2)
+s = jc.init_state(cfg, p, np.array([[2e-4, 2e-4], [6e-4, 6e-4], [3e-4, 7e-4]]), 1e-5)
+step = jc.make_step(cfg)
+nbrs = jc.allocate(cfg, s)
+s1, nbrs, info = step(p, s, nbrs)
+print("PAIRS", sorted(jc.neighbors.listed_pairs(nbrs)), int(info.status))
+print("LOADED", sorted(m for m in sys.modules
+                      if m.split(".")[0] in ("jax_md", "e3nn_jax", "sympy")))
+partition = sys.modules["jax_md.partition"]
+import jax_md  # the whole package, as user code or a benchmark imports it
+print("SAME", jax_md.partition is partition, jax_md.space is sys.modules["jax_md.space"],
+      callable(jax_md.energy.soft_sphere_pair))
+"""
+
+
+def test_a_run_imports_only_the_jax_md_modules_it_uses():
+    """A step loads jax-md's partition and space modules only (not energy -> e3nn ->
+    scipy.signal, sympy, which cost ~6 s of CPU per process), and a later
+    ``import jax_md`` still gives the whole package with those same modules."""
+    proc = subprocess.run([sys.executable, "-c", _LEAN], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = {ln.split()[0]: ln.split(None, 1)[1] for ln in proc.stdout.splitlines()}
+    # 4 slots (<= neighbors.SMALL): every pair of slots is listed, the dead one too.
+    assert out["PAIRS"] == "[(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)] 0"
+    assert out["LOADED"] == str(["jax_md.dataclasses", "jax_md.partition",
+                                 "jax_md.space", "jax_md.util"])
+    assert out["SAME"] == "True True True"
