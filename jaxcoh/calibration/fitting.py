@@ -391,55 +391,87 @@ def _optax(problem, par, method, max_steps, learning_rate, tol, gtol, rtol, poli
         r, status = fn(z, args)
         return 0.5 * jnp.mean(r * r), status
 
-    if par.size <= FORWARD_GRAD_MAX:
+    forward = par.size <= FORWARD_GRAD_MAX
+    if forward:
         loss_fn = _forward_grad(loss_fn)
-
+    # With a forward-mode gradient and no LM polish, the loop's evaluation is the
+    # end's too: residuals, status and Jacobian in one pass of the model, the loss
+    # and its gradient J^T r / n from them, and one more evaluation after the last
+    # update gives the end's residuals and Jacobian. One call site of the model
+    # instead of two (each site is compiled apart).
+    one_site = forward and not polish
+    value_jac = _value_and_jacfwd(fn)
     opt = _optimizer(method, learning_rate, max_steps)
 
     def run_one(z, params):
         def value_only(y):
             return loss_fn(y, params)[0]
 
+        def evaluate(y):
+            if one_site:
+                r, st, jac = value_jac(y, params)
+                val = 0.5 * jnp.mean(r * r)
+                return val, st, jac.T @ r / r.size, r, jac
+            (val, st), g = jax.value_and_grad(loss_fn, has_aux=True)(y, params)
+            return val, st, g, None, None
+
         state = opt.init(z)
         hist = jnp.full((max_steps,), jnp.nan, z.dtype)
+        n_eval = max_steps + 1 if one_site else max_steps
 
         def cond(c):
-            k, _, _, _, done, _, _ = c
-            return (k < max_steps) & ~done
+            k, stop = c[0], c[4]
+            return (k < n_eval) & ~stop
 
         def body(c):
-            k, z, state, prev, _, hist, status = c
-            (val, st), g = jax.value_and_grad(loss_fn, has_aux=True)(z, params)
-            if method == "lbfgs":
-                upd, state = opt.update(g, state, z, value=val, grad=g,
-                                        value_fn=value_only)
-            else:
-                upd, state = opt.update(g, state, z)
+            k, z, state, prev, _, done, hist, status, r, jac = c
+            val, st, g, r_new, jac_new = evaluate(z)
             gnorm = jnp.sqrt(jnp.sum(g * g))
-            done = (val <= tol) | (gnorm <= gtol)
+            met = (val <= tol) | (gnorm <= gtol)
             if rtol > 0:
-                done = done | ((k > 5) & (jnp.abs(prev - val) <= rtol * jnp.abs(val)))
-            z_new = jnp.where(done | ~jnp.isfinite(val), z, optax.apply_updates(z, upd))
-            hist = hist.at[k].set(val)
-            return (k + 1, z_new, state, val, done | ~jnp.isfinite(val), hist,
-                    status | st)
+                met = met | ((k > 5) & (jnp.abs(prev - val) <= rtol * jnp.abs(val)))
+            last = k >= max_steps  # the end's evaluation (one-site loop only)
+            done = jnp.where(last, done, met)
+            stop = last | met | ~jnp.isfinite(val)
 
+            def update(state):
+                if method == "lbfgs":
+                    return opt.update(g, state, z, value=val, grad=g,
+                                      value_fn=value_only)
+                return opt.update(g, state, z)
+
+            upd, state = jax.lax.cond(stop, lambda s: (jnp.zeros_like(z), s), update,
+                                      state)
+            z_new = jnp.where(stop, z, optax.apply_updates(z, upd))
+            hist = jnp.where(last, hist, hist.at[jnp.minimum(k, max_steps - 1)].set(val))
+            if one_site:
+                r, jac = r_new, jac_new
+            return (k + 1, z_new, state, val, stop, done, hist, status | st, r, jac)
+
+        r0 = jac0 = None
+        if one_site:
+            r_aval = jax.eval_shape(fn, z, params)[0]
+            r0 = jnp.zeros(r_aval.shape, r_aval.dtype)
+            jac0 = jnp.zeros(r_aval.shape + z.shape, r_aval.dtype)
         c0 = (jnp.zeros((), jnp.int32), z, state, jnp.asarray(jnp.inf, z.dtype),
-              jnp.zeros((), bool), hist, jnp.zeros((), jnp.int32))
-        k, z, _, _, done, hist, status = jax.lax.while_loop(cond, body, c0)
+              jnp.zeros((), bool), jnp.zeros((), bool), hist, jnp.zeros((), jnp.int32),
+              r0, jac0)
+        k, z, _, val, stop, done, hist, status, r, jac = jax.lax.while_loop(cond, body,
+                                                                           c0)
+        k = jnp.minimum(k, max_steps)
         code = jnp.asarray(optx.RESULTS.successful._value)
         if polish:  # LM from the optax end: its tolerances decide convergence
             _, st = loss_fn(z, params)
             z, val, _, _, converged, code, st2, jac, r = _lm_loop(
                 _jacobian_fn(fn), z, params, polish, 1e-8, atol)
-            st = st | st2
-        else:
-            # The end's residuals, status and Jacobian in one pass of the model (one
-            # call site: each site is compiled apart).
-            r, st, jac = _value_and_jacfwd(fn)(z, params)
+            return z, val, hist, k, converged, code, status | st | st2, jac, r
+        if not one_site:
+            # The end's residuals, status and Jacobian in one pass of the model.
+            r, st, jac = value_jac(z, params)
             val = 0.5 * jnp.mean(r * r)
-            converged = done & jnp.isfinite(val)
-        return z, val, hist, k, converged, code, status | st, jac, r
+            status = status | st
+        converged = done & jnp.isfinite(val)
+        return z, val, hist, k, converged, code, status, jac, r
 
     return run_one
 
