@@ -3,7 +3,8 @@
 The package imports lazily: ``import jaxcoh`` loads only the settings and the errors
 (no JAX). The names below are imported on first use, so that the commands that do not
 simulate (help, ``scenarios``, ``plot``, ``export``, bad input) answer at once and
-JAX and jax-md (about 10 s to import) load only where a run starts.
+JAX and jax-md load only where a run starts (and of jax-md only its neighbour-list
+and space modules: :func:`jaxcoh.neighbors.jax_md_modules`).
 """
 
 from __future__ import annotations
