@@ -106,7 +106,17 @@ class Neighbors:
         return self.nl.did_buffer_overflow
 
     def update(self, position: jax.Array) -> Neighbors:
-        """Inside jit: refresh for new positions (rebuilds when needed)."""
+        """Inside jit: refresh for new positions (rebuilds when needed).
+
+        A list of every pair (``all_pairs``: the cutoff spans the box diagonal, no
+        skin) is returned as it is: every pair of bodies inside the box is within
+        its cutoff, so a rebuild lists the same pairs in the same order, and with
+        no skin jax-md would rebuild it at every step. Skipping it saves the
+        rebuild's run time and its part of the step's program (2-D, 4 slots, XLA
+        level 0: forward compile 1.74 -> 1.48 s, 37 -> 31 us a step). A body that
+        leaves the box is the step's ``OUTSIDE_BOX`` error either way."""
+        if self.all_pairs:
+            return self
         with jax_md_quiet():
             return dataclasses.replace(self, nl=self.nl.update(position))
 

@@ -37,6 +37,29 @@ def test_neighbour_candidates_equal_brute_force(dim):
     assert nb.brute_force_pairs(moved, 0.05) <= nb.listed_pairs(upd)
 
 
+def test_all_pairs_list_holds_every_pair_wherever_the_bodies_go():
+    """Up to ``neighbors.SMALL`` slots the list holds every pair of slots (the dead
+    one too) and the step keeps it as it is (no rebuild): bodies moved anywhere in
+    the box, here to its corners, are all still listed."""
+    n = 12
+    cfg = jc.Config(dim=2, box=(0.2, 0.2), dt=1e-3, capacity=n)
+    p = jc.Params.tio2(2)
+    pos = initial.place(np.full(n - 1, 0.005), cfg.box, rng=3)
+    st = jc.init_state(cfg, p, pos, 0.005)
+    lst = jc.allocate(cfg, st)
+    assert lst.all_pairs and lst.cutoff >= np.hypot(0.2, 0.2)
+    every = {(i, j) for i in range(n) for j in range(i + 1, n)}
+    assert nb.listed_pairs(lst) == every
+    corners = np.array([[0.005, 0.005], [0.195, 0.195], [0.005, 0.195], [0.195, 0.005]])
+    moved = np.concatenate([corners, pos[4:], np.asarray(st.position[n - 1:])])
+    assert nb.brute_force_pairs(moved, lst.cutoff) == every
+    upd = jax.jit(lambda l, x: l.update(x))(lst, jnp.asarray(moved))
+    assert nb.listed_pairs(upd) == every and not bool(upd.did_overflow)
+    s1, lst1, info = jax.jit(jc.make_step(cfg))(p, st.replace(position=jnp.asarray(
+        moved)), lst)
+    assert nb.listed_pairs(lst1) == every and int(info.status) == 0
+
+
 # ---------------------------------------------------------------- a shared small box
 def _small_box(seed=0, n=8, dim=2, e=0.8, friction=0.3, gravity=True, cohesion="none",
                drag="none"):
