@@ -2,7 +2,8 @@
 
 ``allocate`` lives on the host (outside ``jit``): it sizes the cutoff and buffers.
 ``Neighbors.update`` (called by the step) lives inside ``jit``; it rebuilds the jax-md
-list whenever a particle moved more than half the skin. Overflow never passes
+list whenever a particle moved more than half the skin (a list of every pair is kept
+as it is). Overflow never passes
 silently: it is a status bit of the step (``Status.NEIGHBOR_OVERFLOW``), and the host
 driver reallocates and repeats the chunk.
 
