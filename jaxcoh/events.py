@@ -218,6 +218,11 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
     very last round makes slow wall impacts plastic (:func:`apply_walls`)."""
 
     def rounds(count, with_pairs, final, b, tally):
+        if count == 1:  # one round: nothing to skip, so no loop and no conditional
+            b, tally, _ = collision_round(config, law, wall_law, params, path, b, cand,
+                                          ub, t_abs, near, tally, with_pairs, final)
+            return b, tally
+
         def body(i, carry):
             b, tally, done = carry
 
