@@ -277,22 +277,27 @@ def _value_and_jacfwd(fn):
 def _jacobian_fn(fn):
     """``fn`` with the forward-mode Jacobian computed with the residuals (one pass:
     the p tangents pushed through the model together, ``jax.jacfwd``) and a custom
-    JVP ``J dz``. The solver's linearisation is then a matrix product, so the model
-    (rollout) appears once in the compiled solve instead of once per linearisation,
-    materialisation and final Jacobian."""
+    VJP ``ct @ J``. The solver's Jacobian (``jac="bwd"``: ``jax.jacrev``) is then a
+    matrix product, so the model (rollout) appears once in the compiled solve instead
+    of once per linearisation, materialisation and final Jacobian. A custom VJP, not a
+    custom JVP: its forward runs on the primal trace, where a custom JVP's rule is
+    traced under partial evaluation, which walks the whole nested Jacobian program
+    (1.4-3.5 s per linearisation, all of whose inputs are known)."""
     with_jac = _value_and_jacfwd(fn)
 
-    @jax.custom_jvp
+    @jax.custom_vjp
     def core(z, args):
         r, status, _ = with_jac(z, args)
         return r, status
 
-    @core.defjvp
-    def core_jvp(primals, tangents):  # args (the base parameters) are not fitted
-        (z, args), (dz, _) = primals, tangents
+    def core_fwd(z, args):
         r, status, jac = with_jac(z, args)
-        return (r, status), (jac @ dz, np.zeros(jnp.shape(status), jax.dtypes.float0))
+        return (r, status), jac
 
+    def core_bwd(jac, cts):  # args (the base parameters) are not fitted
+        return cts[0] @ jac, None
+
+    core.defvjp(core_fwd, core_bwd)
     return core
 
 
@@ -303,7 +308,7 @@ def _lm_loop(fn, z, args, max_steps, rtol, atol, with_jacobian=True):
     Returns ``(z, loss, history, n_iter, converged, result, status, jac, r)``.
     """
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=lx.QR())
-    options = dict(jac="fwd")
+    options = dict(jac="bwd")  # jax.jacrev of _jacobian_fn's custom VJP
     tags = frozenset()
     f_struct, aux_struct = jax.eval_shape(lambda: fn(z, args))
     state = solver.init(fn, z, args, options, f_struct, aux_struct, tags)
