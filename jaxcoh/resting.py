@@ -76,6 +76,24 @@ def _slow_bounds(v_rest, a_scale, radius, pairs):
     return pair, jnp.minimum(v_rest, band_speed(a_scale, radius))
 
 
+def end_slack(radius, v_rest, pairs, tol, dt):
+    """Per pair (m): the gap within which a pair enters the step-end touching set.
+
+    The set must hold every pair that :func:`contacts` can count at the step end
+    (gap <= max(2 tol, min(v_rest dt, :data:`CONTACT_GAP`) ...)) and the overlapping
+    ones the projection separates; the extra :data:`CONTACT_GAP` (r_i + r_j) covers
+    the projection's moves. The resting-speed term is capped as :func:`contacts`
+    caps it: a large v_rest dt (dt well above the relaxation time, as at a start
+    with fast bodies) would otherwise fill the set, and the buffer sized from it,
+    with pairs far apart that no solver ever acts on.
+    """
+    reach = radius[pairs.i] + radius[pairs.j]
+    return (jnp.maximum(2.0 * jnp.maximum(tol, 1e-9) * reach,
+                        jnp.minimum((v_rest[pairs.i] + v_rest[pairs.j]) * dt,
+                                    CONTACT_GAP * reach))
+            + CONTACT_GAP * reach)
+
+
 def _normals(x, pi, pj):
     d = x[pj] - x[pi]
     dist = contact.safe_norm(d)

@@ -139,10 +139,8 @@ def make_counts(config: Config):
         travel = broad.reach(path, b, config.dt)
         cand = broad.candidates(nbrs.idx, b.x, b.radius, b.alive, travel,
                                 max(config.pairs, min(n_all, nbrs.idx.shape[1] + 1)))
-        reach_pair = b.radius[cand.i] + b.radius[cand.j]
-        slack = (jnp.maximum(2.0 * jnp.maximum(config.overlap_tolerance, 1e-9)
-                             * reach_pair, (b.v_rest[cand.i] + b.v_rest[cand.j])
-                             * config.dt) + 0.01 * reach_pair)
+        slack = resting.end_slack(b.radius, b.v_rest, cand, config.overlap_tolerance,
+                                  config.dt)
         touch = broad.touching(cand, b.x, b.radius, b.alive, slack, cand.size)
         return cand.count, touch.count
 
@@ -196,11 +194,9 @@ def make_step(config: Config):
         xf = jnp.where(b.alive[:, None], xf, b.x)
         vf = jnp.where(b.alive[:, None], vf, 0.0)
         outside = b.alive[:, None] & ((xf < 0) | (xf > bx))
-        reach_pair = b.radius[cand.i] + b.radius[cand.j]
-        end_slack = jnp.maximum(2.0 * jnp.maximum(tol, 1e-9) * reach_pair,
-                                (b.v_rest[cand.i] + b.v_rest[cand.j]) * dt)
         end_set = broad.touching(cand, xf, b.radius, b.alive,
-                                 end_slack + 0.01 * reach_pair, config.contacts)
+                                 resting.end_slack(b.radius, b.v_rest, cand, tol, dt),
+                                 config.contacts)
         xf, n_over, max_over = resting.project(xf, b.radius, b.mass, b.alive, end_set,
                                                tol, bx, sweeps)
         vf, j_wall_r, j_pair_r = resting.rest(xf, vf, b.radius, b.mass, b.alive,

@@ -60,6 +60,38 @@ def test_all_pairs_list_holds_every_pair_wherever_the_bodies_go():
     assert nb.listed_pairs(lst1) == every and int(info.status) == 0
 
 
+def test_step_end_touching_set_holds_every_contact_the_solvers_count():
+    """The step-end touching set (``resting.end_slack``) holds every pair that
+    ``resting.contacts`` counts as touching, for any resting-speed scale; and a fast
+    start (v_rest dt far above the contact band) no longer admits pairs whose gap is
+    beyond the band: the slack stays below 2 CONTACT_GAP (r_i + r_j)."""
+    from jaxcoh import broad, resting
+
+    rng = np.random.default_rng(7)
+    k, dt, tol = 4000, 1e-4, 1e-6
+    r = rng.uniform(1e-6, 6e-6, (k, 2))
+    reach = r.sum(axis=1)
+    gap = rng.uniform(-0.02, 0.05, k) * reach
+    v_rest = 10.0 ** rng.uniform(-6, 1, (k, 2))  # v_rest dt from 1e-10 m to 1e-3 m
+    x = np.zeros((2 * k, 2))
+    x[1::2, 0] = reach + gap
+    x[:, 1] = np.repeat(np.arange(k), 2) * 1e-3 + 0.5  # pairs 1 mm apart
+    radius = jnp.asarray(r.reshape(-1))
+    pairs = broad.Pairs(i=jnp.arange(0, 2 * k, 2), j=jnp.arange(1, 2 * k, 2),
+                        valid=jnp.ones(k, bool), count=jnp.asarray(k))
+    vr = jnp.asarray(v_rest.reshape(-1))
+    box = jnp.asarray([1.0, 10.0])
+    _, touch, _, _ = resting.contacts(jnp.asarray(x), radius, jnp.ones(2 * k, bool), vr,
+                                      pairs, tol, box, dt)
+    slack = np.asarray(resting.end_slack(radius, vr, pairs, tol, dt))
+    touch = np.asarray(touch)
+    assert touch.sum() > 500 and (~touch).sum() > 500  # both kinds occur
+    assert np.all(gap[touch] <= slack[touch])
+    assert np.all(slack <= 2 * resting.CONTACT_GAP * reach * (1 + 1e-6))
+    fast = v_rest.sum(axis=1) * dt > 0.1 * reach
+    assert fast.sum() > 500 and not np.any(touch[fast] & (gap[fast] > 0.011 * reach[fast]))
+
+
 # ---------------------------------------------------------------- a shared small box
 def _small_box(seed=0, n=8, dim=2, e=0.8, friction=0.3, gravity=True, cohesion="none",
                drag="none"):
