@@ -60,6 +60,26 @@ def test_all_pairs_list_holds_every_pair_wherever_the_bodies_go():
     assert nb.listed_pairs(lst1) == every and int(info.status) == 0
 
 
+def test_compaction_keeps_the_first_true_entries_in_order():
+    """broad.first_true against NumPy's flatnonzero: the first ``size`` True
+    entries in order, padded with 0, and the full count (above ``size`` when the
+    buffer is short), for sparse, dense, empty and all-True masks."""
+    from jaxcoh import broad
+
+    rng = np.random.default_rng(3)
+    f = jax.jit(broad.first_true, static_argnums=1)
+    for m, p_true in ((1, 1.0), (7, 0.0), (500, 0.02), (500, 0.5), (4000, 0.999)):
+        mask = rng.random(m) < p_true
+        want = np.flatnonzero(mask)
+        for size in (1, 8, 64, 600):
+            sel, count = f(jnp.asarray(mask), size)
+            got = np.asarray(sel)
+            assert int(count) == want.size
+            k = min(size, want.size)
+            np.testing.assert_array_equal(got[:k], want[:k])
+            assert np.all(got[k:] == 0)
+
+
 def test_step_end_touching_set_holds_every_contact_the_solvers_count():
     """The step-end touching set (``resting.end_slack``) holds every pair that
     ``resting.contacts`` counts as touching, for any resting-speed scale; and a fast
