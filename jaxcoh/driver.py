@@ -58,6 +58,45 @@ def grow_buffers(config: Config, status: Status, candidates: int, contacts: int
     return config.replace(**changes) if changes else config
 
 
+#: A buffer is shrunk once the run needs at most this fraction of it.
+SHRINK_BELOW = 0.125
+#: ... and the rest of the run, at its current rate, takes at least this many times
+#: the compile of the smaller buffers (an estimate; 0: shrink whenever oversized).
+SHRINK_PAYBACK = 2.0
+
+
+def shrunk_buffers(config: Config, candidates: int, contacts: int,
+                   automatic: tuple[bool, bool]) -> Config:
+    """The config with its automatic pair buffers fitted to a smaller need (host).
+
+    ``candidates`` and ``contacts`` are the largest counts the last chunk measured.
+    A buffer that the user left automatic (``automatic``: pair, contact) and that
+    holds at least 1 / :data:`SHRINK_BELOW` times those counts is resized as
+    :func:`jaxcoh.simulate.sized` sizes it (twice the count, at least 64 and 32).
+    Results do not depend on the buffer sizes; a later overflow grows the buffer
+    again (:func:`grow_buffers`).
+    """
+    n_all = max(config.capacity * (config.capacity - 1) // 2, 1)
+    changes = {}
+    if automatic[0] and int(candidates) <= SHRINK_BELOW * config.pairs:
+        want = min(max(64, 2 * int(candidates)), n_all)
+        if want < config.pairs:
+            changes["pair_capacity"] = want
+    if automatic[1] and int(contacts) <= SHRINK_BELOW * config.contacts:
+        want = max(32, 2 * int(contacts))
+        if want < config.contacts:
+            changes["contact_capacity"] = want
+    return config.replace(**changes) if changes else config
+
+
+def worth_shrinking(remaining_s: float, compile_s: float) -> bool:
+    """Shrink the buffers (one compile) only when the rest of the run, at its
+    current rate, takes at least :data:`SHRINK_PAYBACK` times that compile: a
+    step over oversized buffers costs in proportion to their size, so a fit to an
+    eighth of the need at least halves it, and then the compile is paid back."""
+    return remaining_s >= SHRINK_PAYBACK * compile_s
+
+
 @dataclasses.dataclass(frozen=True)
 class Regrowth:
     """What an overflowing chunk needs before it is repeated (host).
@@ -292,6 +331,10 @@ class Driver:
         """Recompile the chunk for ``config`` (grown buffers)."""
         raise NotImplementedError
 
+    def resize(self, k: int, n_chunks: int, totals, wall: float) -> None:
+        """After chunk ``k`` (1-based) was accepted in ``wall`` seconds: fit the
+        buffers to a smaller need when that pays (default: keep them)."""
+
     # ------------------------------------------------------------------ hooks
     def advance(self):
         """One chunk from the current state: ``(new, totals, records)``."""
@@ -335,8 +378,10 @@ class Driver:
         start = _time.perf_counter()
         k0 = k
         while k < n_chunks:
+            t_chunk = _time.perf_counter()
             new, tot, rec = self.advance()
             status = np.atleast_1d(self.statuses(tot))
+            t_chunk = _time.perf_counter() - t_chunk
             bad = np.nonzero(status & int(REGROW_BITS))[0]
             if bad.size:
                 step0 = k * self.chunk_steps
@@ -361,6 +406,7 @@ class Driver:
             if rec is not None:
                 self.frames.add(self.host_record(rec))
             k += 1
+            self.resize(k, n_chunks, tot, t_chunk)
             self.after_chunk(k, n_chunks)
             if self.progress is not None:
                 elapsed = _time.perf_counter() - start

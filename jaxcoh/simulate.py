@@ -128,6 +128,8 @@ class RunResult:
         resting contacts), ``merges``, per-frame ``cohesive_impulse``...).
       totals: accumulated :class:`StepInfo` over the run.
       steps: steps run. wall_time: seconds. reallocations: neighbour-list regrowths.
+      config: the config of the last chunk (its pair buffers as sized, grown or
+        shrunk by the run).
     """
 
     state: ParticleState
@@ -137,6 +139,7 @@ class RunResult:
     steps: int
     wall_time: float
     reallocations: int = 0
+    config: Config | None = None
 
 
 class Runner:
@@ -162,6 +165,31 @@ class Runner:
         self._chunk = compiling.jit(
             lambda p, s, n: rollout(self.step, p, s, n, chunk_steps, record_every,
                                     self.observe, checkpoint=False))
+        #: Wall time (s) of the first chunk (trace and compile included) and the
+        #: fastest chunk since, as :func:`run` measured them (None until known).
+        self.first_wall: float | None = None
+        self.chunk_wall: float | None = None
+
+    @classmethod
+    def cached(cls, config: Config, chunk_steps: int, record_every: int,
+               observe: Callable | None = None) -> bool:
+        """Whether :meth:`get` has a runner for these settings already."""
+        return (config, chunk_steps, record_every, observe) in cls._cache
+
+    def note_wall(self, wall: float) -> None:
+        """Record the wall time of one chunk (host, blocking)."""
+        if self.first_wall is None:
+            self.first_wall = wall
+        else:
+            self.chunk_wall = wall if self.chunk_wall is None else min(self.chunk_wall,
+                                                                       wall)
+
+    @property
+    def compile_wall(self) -> float | None:
+        """Estimated trace and compile time (s): first chunk minus the fastest."""
+        if self.first_wall is None or self.chunk_wall is None:
+            return None
+        return max(self.first_wall - self.chunk_wall, 0.0)
 
     @classmethod
     def get(cls, config: Config, chunk_steps: int = 100, record_every: int = 10,
@@ -245,8 +273,11 @@ def run(
       resume: continue from ``checkpoint_path`` when it exists. The result is
         bit-identical to the uninterrupted run with the same inputs.
       size_buffers: size automatic pair buffers (``pair_capacity`` /
-        ``contact_capacity`` = 0) from the initial state (:func:`sized`); they grow
-        on overflow either way. Results do not depend on the buffer sizes.
+        ``contact_capacity`` = 0) from the initial state (:func:`sized`), and fit
+        them once to a need that fell to an eighth of them (a fast start that
+        relaxes) when the rest of the run repays the compile
+        (:func:`jaxcoh.driver.shrunk_buffers`); they grow on overflow either way.
+        Results do not depend on the buffer sizes.
 
     Raises:
       NeighborListOverflow: the list could not be grown enough.
@@ -263,30 +294,54 @@ def run(
         nbrs = alloc.make(config)
     else:
         alloc = None  # a caller's list: resumable only through its own arrays
+    automatic = (False, False)
     if runner is None:
         if size_buffers:
+            automatic = (not config.pair_capacity, not config.contact_capacity)
             config = sized(config, params, state, nbrs)
         runner = Runner.get(config, chunk_steps, record_every)
     else:
         config = runner.config
     n_chunks = -(-n_steps // runner.chunk_steps)
     drv = _RunDriver(config, runner, params, state, nbrs, alloc, progress,
-                     max_reallocations, checkpoint_every, checkpoint_path)
+                     max_reallocations, checkpoint_every, checkpoint_path, automatic)
     wall = drv.loop(drv.start(resume, state), n_chunks)
     return RunResult(state=drv.state, nbrs=drv.nbrs, frames=drv.frames.joined(),
                      totals=drv.total, steps=n_chunks * drv.runner.chunk_steps,
-                     wall_time=wall, reallocations=drv.n_reallocations)
+                     wall_time=wall, reallocations=drv.n_reallocations,
+                     config=drv.config)
 
 
 class _RunDriver(driver.Driver):
     """:func:`run`'s hooks of the shared chunk loop (:class:`jaxcoh.driver.Driver`)."""
 
     def __init__(self, config, runner, params, state, nbrs, alloc, progress,
-                 max_reallocations, checkpoint_every, checkpoint_path):
+                 max_reallocations, checkpoint_every, checkpoint_path,
+                 automatic=(False, False)):
         super().__init__(runner.chunk_steps, max_reallocations, progress,
                          checkpoint_every, checkpoint_path)
         self.config, self.runner, self.params = config, runner, params
         self.state, self.nbrs, self.alloc = state, nbrs, alloc
+        self.automatic = automatic  # which buffers run() may shrink
+        self.shrunk = False
+
+    def resize(self, k, n_chunks, tot, wall):
+        """Once per run: fit automatic buffers that the run now needs an eighth of
+        (:func:`jaxcoh.driver.shrunk_buffers`), when the rest of the run repays
+        the compile (:func:`jaxcoh.driver.worth_shrinking`)."""
+        self.runner.note_wall(wall)
+        if self.shrunk or k >= n_chunks or not any(self.automatic):
+            return
+        small = driver.shrunk_buffers(self.config, tot.candidates, tot.contacts,
+                                      self.automatic)
+        r = self.runner
+        if small == self.config or r.chunk_wall is None:
+            return
+        cost = (0.0 if Runner.cached(small, r.chunk_steps, r.record_every, r.observe)
+                else r.compile_wall)
+        if driver.worth_shrinking((n_chunks - k) * r.chunk_wall, cost):
+            self.shrunk = True
+            self.rebuild(small)
 
     def rebuild(self, config):
         self.config = config

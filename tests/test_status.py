@@ -190,6 +190,54 @@ def test_ensemble_recovers_as_run_does_with_the_same_progress(record_compiles):
     assert "step 20/20" in buf.getvalue() and "x 3 members" in buf.getvalue()
 
 
+def test_shrink_rule():
+    """driver.shrunk_buffers: an automatic buffer the need fell to an eighth of is
+    fitted to twice the need (at least 64 / 32 slots, at most every pair); a buffer
+    the user set, or one still needed, is kept. worth_shrinking: the rest of the
+    run must take SHRINK_PAYBACK times the compile."""
+    from jaxcoh import driver
+
+    cfg = CFG.replace(capacity=100, pair_capacity=2000, contact_capacity=800)
+    small = driver.shrunk_buffers(cfg, 40, 3, (True, True))
+    assert (small.pair_capacity, small.contact_capacity) == (80, 32)
+    assert driver.shrunk_buffers(cfg, 40, 3, (False, True)).pair_capacity == 2000
+    assert driver.shrunk_buffers(cfg, 40, 3, (True, False)).contact_capacity == 800
+    assert driver.shrunk_buffers(cfg, 251, 101, (True, True)) == cfg  # > 1/8 used
+    assert driver.shrunk_buffers(cfg, 250, 100, (True, True)).pair_capacity == 500
+    assert driver.shrunk_buffers(cfg.replace(pair_capacity=64), 0, 0,
+                                 (True, False)).pair_capacity == 64  # the floor
+    assert driver.shrunk_buffers(CFG.replace(pair_capacity=64), 0, 0,
+                                 (True, False)).pair_capacity == 8 * 7 // 2  # all
+    assert driver.worth_shrinking(10.0, 10.0 / driver.SHRINK_PAYBACK)
+    assert not driver.worth_shrinking(10.0, 1.01 * 10.0 / driver.SHRINK_PAYBACK)
+
+
+def test_run_shrinks_automatic_buffers_once_the_need_falls(monkeypatch):
+    """A fast start that relaxes (48 bodies at 0.5 m/s rms, drag-dominated): run
+    sizes the candidate buffer from the start (every pair, 1128); the need then
+    falls below an eighth, and run fits the buffer to it once (SHRINK_PAYBACK = 0:
+    whenever oversized). The result equals, bit for bit, a run that keeps the
+    start's buffer (set by hand, so never shrunk)."""
+    from jaxcoh import driver, scenarios
+
+    case = scenarios.load_case("demo").override(particles=dict(n=48, velocity_rms=0.5))
+    cfg, p, st = scenarios.build(case)
+    start = jc.simulate.sized(cfg, p, st, jc.allocate(cfg, st))
+    assert start.pair_capacity == 48 * 47 // 2
+    monkeypatch.setattr(driver, "SHRINK_PAYBACK", 0.0)
+    res = jc.simulate.run(cfg, p, st, 400, chunk_steps=100, record_every=50)
+    assert res.config.pair_capacity < start.pair_capacity // 8
+    assert res.reallocations == 0 and Status(int(res.totals.status)) == Status.OK
+    ref = jc.simulate.run(start, p, st, 400, chunk_steps=100, record_every=50)
+    assert ref.config.pair_capacity == start.pair_capacity
+    assert int(ref.totals.pair_collisions) > 0 and int(ref.totals.merges) > 0
+    for f in ("position", "velocity", "spin", "radius", "alive"):
+        np.testing.assert_array_equal(np.asarray(getattr(res.state, f)),
+                                      np.asarray(getattr(ref.state, f)), f)
+    for key in ref.frames:
+        np.testing.assert_array_equal(res.frames[key], ref.frames[key], key)
+
+
 def test_one_regrowth_rule():
     """driver.regrowth: buffers at least double, a short cutoff grows at least
     geometrically (the chunk-start state may not show the travel), a pair or
