@@ -120,7 +120,11 @@ def test_cunningham_diffusion_uses_the_slip_corrected_mobility():
 def test_noise_is_reproducible_and_differentiable_in_temperature():
     """Same key, same path; the key advances; d<x^2>/dT by reparameterisation equals
     central finite differences (fixed noise), and the T = 0 run is deterministic.
-    27 particles, 3 steps (the compile of the gradient dominates)."""
+    27 particles, 3 steps. The derivative is forward mode (``jax.jvp``, as the
+    least-squares fits take their Jacobians): the Brownian path has no custom
+    derivative rules and no loops, so reverse mode is the transpose of this same
+    linear map (reverse mode through the step: tests/test_calibrate_gradients.py);
+    its trace and compile took 27 s (of this test's 53), the forward one's 8 s."""
     cfg, p, st, nbrs, tau, s2 = _setup(3.0, side=3)
     step = jc.make_step(cfg)
 
@@ -134,7 +138,8 @@ def test_noise_is_reproducible_and_differentiable_in_temperature():
     assert float(a) == float(b) > 0
     s1, _, _ = jax.jit(step)(p, st, nbrs)
     assert not np.array_equal(np.asarray(s1.key), np.asarray(st.key))
-    g = float(jax.jit(jax.grad(msd))(jnp.asarray(293.15)))
+    g = float(jax.jit(lambda t: jax.jvp(msd, (t,), (jnp.ones_like(t),))[1])(
+        jnp.asarray(293.15)))
     h = 1.0
     fd = (float(f(jnp.asarray(294.15))) - float(f(jnp.asarray(292.15)))) / (2 * h)
     assert g == pytest.approx(fd, rel=1e-6)
