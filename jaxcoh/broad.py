@@ -48,8 +48,8 @@ def first_true(mask, size: int):
 
     ``jnp.nonzero(mask, size=size)`` does the same with a scatter over the whole
     mask; a running count and a binary search for each of the ``size`` slots is
-    2-3x faster on XLA:CPU (a 32808-entry list: 0.47 -> 0.16 ms for 64 slots,
-    0.25 ms for 2388) and parallel on a GPU.
+    1.4-2x faster on XLA:CPU (a 32808-entry mask: 368 -> 177 us for 64 slots,
+    475 -> 297 us for 2388; benchmarks/README.md) and parallel on a GPU.
     """
     cs = jnp.cumsum(mask, dtype=jnp.int32)
     count = cs[-1] if mask.shape[0] else jnp.zeros((), jnp.int32)

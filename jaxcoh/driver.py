@@ -65,6 +65,15 @@ SHRINK_BELOW = 0.125
 SHRINK_PAYBACK = 2.0
 
 
+def fitted_buffers(config: Config, candidates: int, contacts: int,
+                   headroom: float = 2.0) -> tuple[int, int]:
+    """The pair and contact buffer sizes that fit these counts: ``headroom`` times
+    each, at least 64 and 32 slots, the candidates at most every pair (host)."""
+    n_all = max(config.capacity * (config.capacity - 1) // 2, 1)
+    return (min(max(64, int(headroom * int(candidates))), n_all),
+            max(32, int(headroom * int(contacts))))
+
+
 def shrunk_buffers(config: Config, candidates: int, contacts: int,
                    automatic: tuple[bool, bool]) -> Config:
     """The config with its automatic pair buffers fitted to a smaller need (host).
@@ -72,20 +81,18 @@ def shrunk_buffers(config: Config, candidates: int, contacts: int,
     ``candidates`` and ``contacts`` are the largest counts the last chunk measured.
     A buffer that the user left automatic (``automatic``: pair, contact) and that
     holds at least 1 / :data:`SHRINK_BELOW` times those counts is resized as
-    :func:`jaxcoh.simulate.sized` sizes it (twice the count, at least 64 and 32).
+    :func:`jaxcoh.simulate.sized` sizes it (:func:`fitted_buffers`).
     Results do not depend on the buffer sizes; a later overflow grows the buffer
     again (:func:`grow_buffers`).
     """
-    n_all = max(config.capacity * (config.capacity - 1) // 2, 1)
+    want_pairs, want_contacts = fitted_buffers(config, candidates, contacts)
     changes = {}
-    if automatic[0] and int(candidates) <= SHRINK_BELOW * config.pairs:
-        want = min(max(64, 2 * int(candidates)), n_all)
-        if want < config.pairs:
-            changes["pair_capacity"] = want
-    if automatic[1] and int(contacts) <= SHRINK_BELOW * config.contacts:
-        want = max(32, 2 * int(contacts))
-        if want < config.contacts:
-            changes["contact_capacity"] = want
+    if (automatic[0] and int(candidates) <= SHRINK_BELOW * config.pairs
+            and want_pairs < config.pairs):
+        changes["pair_capacity"] = want_pairs
+    if (automatic[1] and int(contacts) <= SHRINK_BELOW * config.contacts
+            and want_contacts < config.contacts):
+        changes["contact_capacity"] = want_contacts
     return config.replace(**changes) if changes else config
 
 

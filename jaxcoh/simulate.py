@@ -218,20 +218,20 @@ def sized(config: Config, params: Params, state: ParticleState, nbrs: nb.Neighbo
 
     Only buffers left at 0 (automatic) are sized: the candidate and touching-pair
     counts of one step from ``state`` (measured with the always-sufficient default
-    buffers) times ``headroom``, at least 64 and 32. :func:`run` grows them on
+    buffers) times ``headroom``, at least 64 and 32
+    (:func:`jaxcoh.driver.fitted_buffers`). :func:`run` grows them on
     overflow; a pure :func:`rollout` cannot, so its caller checks
     ``totals.status`` (or keeps the defaults).
     """
     if config.pair_capacity and config.contact_capacity:
         return config
     candidates, contacts = (int(c) for c in _counts_fn(config)(params, state, nbrs))
-    n_all = max(config.capacity * (config.capacity - 1) // 2, 1)
+    pairs, contact_slots = driver.fitted_buffers(config, candidates, contacts, headroom)
     changes = {}
     if not config.pair_capacity:
-        changes["pair_capacity"] = min(max(64, int(headroom * candidates)),
-                                       n_all)
+        changes["pair_capacity"] = pairs
     if not config.contact_capacity:
-        changes["contact_capacity"] = max(32, int(headroom * contacts))
+        changes["contact_capacity"] = contact_slots
     return config.replace(**changes)
 
 
