@@ -98,16 +98,17 @@ def allocate(config, state, **kw):
 
 
 def rollout_runner(config, params, state, nbrs, k: int):
-    """A jitted ``k``-step rollout; returns a thunk that runs it once, blocks, and
+    """A ``k``-step rollout compiled as jaxcoh's drivers compile it
+    (:func:`jaxcoh.compiling.jit`); returns a thunk that runs it once, blocks, and
     returns ``(state, nbrs, totals)``."""
     import jax
 
     import jaxcoh as jc
-    from jaxcoh import simulate
+    from jaxcoh import compiling, simulate
 
     step = jc.make_step(config)
 
-    @jax.jit
+    @compiling.jit
     def run(params, state, nbrs):
         s, n, tot, _ = simulate.rollout(step, params, state, nbrs, k, checkpoint=False)
         return s, n, tot

@@ -9,10 +9,13 @@ side is a jitted ``lax.scan`` of ``k`` steps, timed after compilation with
 interleaved in one process so that machine load hits both alike.
 
 * jaxcoh: ``jc.make_step`` (Stokes drag, gravity, cohesion, TOI rounds, resting-contact
-  solvers), ``jaxcoh.simulate.rollout(..., checkpoint=False)``.
+  solvers), ``jaxcoh.simulate.rollout(..., checkpoint=False)``, compiled as jaxcoh's
+  drivers compile it (``jaxcoh.compiling.jit``).
 * jax-md: ``energy.soft_sphere_neighbor_list`` (sigma = diameter, alpha = 2, epsilon set
   so a contact lasts ~20 steps) + ``simulate.nve`` (velocity Verlet), masses of the
-  particles. Free space (``space.free``), as jaxcoh's walled box.
+  particles. Free space (``space.free``), as jaxcoh's walled box. It is compiled twice,
+  with XLA's defaults (``jax.jit``) and with jaxcoh's XLA options, and the faster of
+  the two is the reference (``jaxmd_softsphere_psps``; both are in the JSON).
 
 Usage::
 
@@ -28,6 +31,7 @@ Prints ``{"cases": [{"dim", "N", "jaxcoh_psps", "jaxmd_softsphere_psps", "ratio"
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import math
 import os
@@ -49,7 +53,7 @@ COMPILE_CACHE = common.enable_compile_cache()
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxcoh import simulate  # noqa: E402
+from jaxcoh import compiling, simulate  # noqa: E402
 
 DIAMETER = common.DIAMETER  # m
 SPEED = 0.1  # m/s rms per component
@@ -74,8 +78,9 @@ def make_case(dim, n, *, dt=DT, fraction=None, speed=SPEED, seed=0, sized=True,
     return config, params, state, nbrs
 
 
-def jaxmd_runner(config, params, state, nbrs, k, dt=None):
-    """jax-md soft-sphere NVE over the same particles and the same neighbour list."""
+def jaxmd_runner(config, params, state, nbrs, k, dt=None, compiler_options=None):
+    """jax-md soft-sphere NVE over the same particles and the same neighbour list,
+    compiled with XLA's defaults or with ``compiler_options``."""
     from jax_md import energy, space
     from jax_md import simulate as md_sim
 
@@ -94,7 +99,7 @@ def jaxmd_runner(config, params, state, nbrs, k, dt=None):
     md_state = init_fn(jax.random.PRNGKey(0), state.position, 0.0, mass=mass,
                        momenta=mass[:, None] * state.velocity, neighbor=nbrs.nl)
 
-    @jax.jit
+    @functools.partial(jax.jit, compiler_options=compiler_options)
     def run(md_state, nl):
         def body(carry, _):
             s, nl = carry
@@ -124,17 +129,22 @@ def measure_case(dim, n, quick, repeats):
     k = steps_for(n, quick)
     rc = common.rollout_runner(config, params, state, nbrs, k)
     rm = jaxmd_runner(config, params, state, nbrs, k)
-    (tc, tm), all_t, comp = common.side_by_side([rc, rm], repeats)
+    rs = jaxmd_runner(config, params, state, nbrs, k,
+                      compiler_options=compiling.COMPILER_OPTIONS)
+    (tc, td, ts), all_t, comp = common.side_by_side([rc, rm, rs], repeats)
+    tm = min(td, ts)  # jax-md at the faster of its two compilations
     _, _, tot = rc()
     return dict(
         dim=dim, N=n,
         jaxcoh_psps=n * k / tc,
         jaxmd_softsphere_psps=n * k / tm,
         ratio=tm / tc,
+        jaxmd_default_options_psps=n * k / td,
+        jaxmd_jaxcoh_options_psps=n * k / ts,
         steps_per_call=k, repeats=repeats,
         jaxcoh_s_per_step=tc / k, jaxmd_s_per_step=tm / k,
-        jaxcoh_times=all_t[0], jaxmd_times=all_t[1],
-        compile_s=dict(jaxcoh=comp[0], jaxmd=comp[1]),
+        jaxcoh_times=all_t[0], jaxmd_times=all_t[1], jaxmd_jaxcoh_options_times=all_t[2],
+        compile_s=dict(jaxcoh=comp[0], jaxmd=comp[1], jaxmd_jaxcoh_options=comp[2]),
         neighbor_cutoff=nbrs.cutoff, neighbor_skin=nbrs.skin,
         neighbor_buffer=int(nbrs.idx.shape[1]), pair_capacity=config.pairs,
         candidates_max=int(tot.candidates), pair_collisions=int(tot.pair_collisions),

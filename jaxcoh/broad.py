@@ -75,12 +75,24 @@ def reach(path, b, dt):
     return 2.0 * speed * dt + 0.5 * alpha * dt * dt
 
 
+#: Touching bodies qualify as candidates up to this fraction of r past contact.
+TOUCH_SLACK = 1e-9
+
+
+def list_reach(radius, alive, travel):
+    """Per slot (m): how far from its centre a body can meet another this step
+    (radius, travel and the touching slack of :func:`candidates`; 0 for a dead
+    slot), the reach :meth:`jaxcoh.neighbors.Neighbors.update` keeps the list
+    complete for."""
+    return jnp.where(alive, (1.0 + TOUCH_SLACK) * radius + travel, 0.0)
+
+
 def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
     """Pairs of the neighbour list ``idx`` (2, m) that can touch within the step.
 
     A pair qualifies when its gap is at most the sum of the two bodies' ``travel``
-    (plus 1e-9 r: touching bodies always qualify). Padding entries of the list
-    (index = capacity) never qualify.
+    (plus :data:`TOUCH_SLACK` r: touching bodies always qualify). Padding entries of
+    the list (index = capacity) never qualify.
     """
     n = x.shape[0]
     pad = jnp.full((1,), n, idx.dtype)  # never empty
@@ -92,7 +104,7 @@ def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
     xs = jax.lax.stop_gradient(x)
     gap = contact.safe_norm(xs[jj] - xs[ii]) - radius[ii] - radius[jj]
     near = listed & alive[ii] & alive[jj] & (
-        gap <= travel[ii] + travel[jj] + 1e-9 * radius[ii])
+        gap <= travel[ii] + travel[jj] + TOUCH_SLACK * radius[ii])
     return compact(near, ii.astype(jnp.int32), jj.astype(jnp.int32), size)
 
 

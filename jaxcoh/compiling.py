@@ -10,6 +10,16 @@ spheres at the default level 10.1 -> 7.9 s, 8.4 vs 8.2 ms a step). Numerics are
 those of the same XLA ops (no fast-math). The option only concerns the CPU backend;
 other backends ignore it.
 
+``xla_cpu_experimental_ynn_fusion_type = ""`` keeps XLA:CPU from handing reductions
+to YNNPACK. jaxlib 0.10 does so by default for every ``jnp.sum(a * b, axis=-1)``
+over the 2 or 3 components of a vector, and each becomes a separate kernel that
+breaks the fusion around it: a dot product and a norm over 5236 2-D vectors took
+54 us instead of 6 us, and the step spent most of its time in such kernels. Without
+them the step runs 1.7-2.5x faster (``benchmarks/throughput.py``, 2-D and 3-D,
+N = 1e3 and 1e4; at XLA level 0 too) and compiles in the same time. jax-md's
+soft-sphere step gains less from it (1.0-1.6x); the throughput benchmark compiles
+it both ways and compares with the faster.
+
 ``jit(fn, **options)`` is ``jax.jit`` with :data:`COMPILER_OPTIONS` (plus
 ``options``); the host drivers, ensembles and calibration compile through it. A
 step you ``jax.jit`` yourself gets XLA's defaults unless you pass
@@ -21,7 +31,8 @@ from __future__ import annotations
 import jax
 
 #: Compiler options of jaxcoh's programs (see the module docstring).
-COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False}
+COMPILER_OPTIONS = {"xla_cpu_use_fusion_emitters": False,
+                    "xla_cpu_experimental_ynn_fusion_type": ""}
 
 
 def options(**extra) -> dict:

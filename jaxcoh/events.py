@@ -81,6 +81,10 @@ def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_
                         rad_j, rj["acc"], b.v_rest[pi] + b.v_rest[pj], near_pair,
                         net_load=config.friction_load == "net")
     merge = acc_pair & out.stick & config.merge & law.merges
+    # The heavier body's slot keeps the agglomerate (slot i on equal masses): its
+    # centre moves least, so the neighbour list rarely needs a rebuild for it.
+    keep_i = merge & (mi >= mj)
+    keep_j = merge & ~(mi >= mj)
     lam_i, lam_j = ri["lam"], rj["lam"]
     new = dict(x=(xi, xj), v=(out.vi, out.vj), w=(out.wi, out.wj), acc=(out.ai, out.aj),
                lam=(lam_i, lam_j), radius=(rad_i, rad_j), mass=(mi, mj), tp=(t, t))
@@ -88,28 +92,34 @@ def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_
     def with_merges(new):
         mg, lam_m, acc_m = response.merged(config, params, xi, vi, wi, mi, rad_i, xj, vj,
                                            wj, mj, rad_j, t_abs + t)
-        mm = merge[:, None]
 
-        def sel(a, b_, mask):
-            return jnp.where(mask, a, b_)
+        def rows(merged, a_i, a_j, dead=None):
+            """(i row, j row): the merged body in the kept slot, ``dead`` (or the
+            body's own value) in the other."""
+            ki = keep_i.reshape(keep_i.shape + (1,) * (merged.ndim - 1))
+            kj = keep_j.reshape(ki.shape)
+            out_i = a_i if dead is None else jnp.where(kj, dead, a_i)
+            out_j = a_j if dead is None else jnp.where(ki, dead, a_j)
+            return jnp.where(ki, merged, out_i), jnp.where(kj, merged, out_j)
 
         new = dict(new)
-        new["x"] = (sel(mg.position, xi, mm), xj)
-        new["v"] = (sel(mg.velocity, out.vi, mm), sel(0.0, out.vj, mm))
-        new["w"] = (sel(mg.spin, out.wi, mm), sel(0.0, out.wj, mm))
-        new["acc"] = (sel(acc_m, out.ai, mm), sel(0.0, out.aj, mm))
-        new["lam"] = (sel(lam_m, lam_i, merge), sel(0.0, lam_j, merge))
-        new["radius"] = (sel(mg.radius, rad_i, merge), rad_j)
-        new["mass"] = (sel(mg.mass, mi, merge), mj)
+        new["x"] = rows(mg.position, xi, xj)
+        new["v"] = rows(mg.velocity, out.vi, out.vj, 0.0)
+        new["w"] = rows(mg.spin, out.wi, out.wj, 0.0)
+        new["acc"] = rows(acc_m, out.ai, out.aj, 0.0)
+        new["lam"] = rows(lam_m, lam_i, lam_j, 0.0)
+        new["radius"] = rows(mg.radius, rad_i, rad_j)
+        new["mass"] = rows(mg.mass, mi, mj)
         return new
 
     if config.merge and law.merges:
         new = jax.lax.cond(jnp.any(merge), with_merges, lambda new: new, new)
     upd = {k: _gather_update(owner, getattr(b, k), *v) for k, v in new.items()}
     n_i, n_j = b.n_primary[pi], b.n_primary[pj]
-    n_prim = _gather_update(owner, b.n_primary, jnp.where(merge, n_i + n_j, n_i),
-                            jnp.where(merge, 0, n_j))
-    dead = _gather_update(owner, jnp.zeros_like(b.alive), jnp.zeros_like(merge), merge)
+    n_prim = _gather_update(owner, b.n_primary,
+                            jnp.where(keep_i, n_i + n_j, jnp.where(keep_j, 0, n_i)),
+                            jnp.where(keep_j, n_i + n_j, jnp.where(keep_i, 0, n_j)))
+    dead = _gather_update(owner, jnp.zeros_like(b.alive), keep_j, keep_i)
     j_c = jnp.where(acc_pair, out.j_c, 0.0)
     cohesive = tally.cohesive + _gather_update(owner, jnp.zeros_like(tally.cohesive),
                                                j_c, j_c)

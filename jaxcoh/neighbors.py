@@ -89,14 +89,18 @@ class Neighbors:
     Attributes:
       nl: the jax-md ``NeighborList`` (OrderedSparse).
       cutoff: the pair cutoff (m) the list guarantees between rebuilds (static).
-      skin: the extra shell (m) beyond the cutoff; rebuild after a move of skin/2.
+      skin: the extra shell (m) beyond the cutoff: the list holds every pair within
+        ``cutoff + skin`` of each other at its last build.
       all_pairs: True when the cutoff spans the whole box (every pair is listed).
+      rebuild: jax-md's update function that rebuilds unconditionally (the same list
+        radius, cell list and buffer), used by :meth:`update` with ``reach``.
     """
 
     nl: jax_md.partition.NeighborList  # noqa: F821 (jax-md is imported on use)
     cutoff: float
     skin: float
     all_pairs: bool
+    rebuild: object = None
 
     @property
     def idx(self) -> jax.Array:
@@ -106,8 +110,22 @@ class Neighbors:
     def did_overflow(self) -> jax.Array:
         return self.nl.did_buffer_overflow
 
-    def update(self, position: jax.Array) -> Neighbors:
+    @property
+    def radius(self) -> float:
+        """The list radius (m): every pair this close at the last build is listed."""
+        return self.cutoff + self.skin
+
+    def update(self, position: jax.Array, reach: jax.Array | None = None) -> Neighbors:
         """Inside jit: refresh for new positions (rebuilds when needed).
+
+        Without ``reach``, jax-md's own rule: rebuild once a body moved more than
+        half the skin since the last build. With ``reach`` (per slot, m: the radius
+        plus the distance the body can travel this step, 0 for dead slots), rebuild
+        only when a pair that can touch this step might be missing
+        (:func:`needs_rebuild`); that is never more often than jax-md's rule while
+        the cutoff covers 2 (r + travel) (``Status.CUTOFF_TOO_SMALL`` is clear),
+        and an agglomeration step, whose merged bodies jump to their centre of
+        mass, no longer rebuilds the whole list.
 
         A list of every pair (``all_pairs``: the cutoff spans the box diagonal, no
         skin) is returned as it is: every pair of bodies inside the box is within
@@ -119,12 +137,41 @@ class Neighbors:
         if self.all_pairs:
             return self
         with jax_md_quiet():
-            return dataclasses.replace(self, nl=self.nl.update(position))
+            if reach is None or self.rebuild is None:
+                return dataclasses.replace(self, nl=self.nl.update(position))
+            need = needs_rebuild(position, self.nl.reference_position, reach,
+                                 self.radius)
+            nl = jax.lax.cond(need, lambda nl: self.rebuild(position, nl),
+                              lambda nl: nl, self.nl)
+            return dataclasses.replace(self, nl=nl)
 
 
 jax.tree_util.register_dataclass(
-    Neighbors, data_fields=["nl"], meta_fields=["cutoff", "skin", "all_pairs"]
+    Neighbors, data_fields=["nl"], meta_fields=["cutoff", "skin", "all_pairs", "rebuild"]
 )
+
+#: Relative margin of :func:`needs_rebuild` against round-off in the distances.
+REBUILD_MARGIN = 1e-5
+
+
+def needs_rebuild(position, reference, reach, radius):
+    """Whether a list built at ``reference`` with list radius ``radius`` may miss a
+    pair that can touch this step (inside jit; no gradient flows through it).
+
+    A pair (a, b) the list does not hold was at least ``radius`` apart at the build,
+    so it is now at least ``radius - d_a - d_b`` apart (d: each body's move since
+    the build). It can touch within the step only if its distance is at most
+    ``reach_a + reach_b`` (radii plus in-step travel, as
+    :func:`jaxcoh.broad.candidates` tests). So the list is complete while the two
+    largest ``d + reach`` over the bodies sum to less than ``radius`` (less a
+    relative :data:`REBUILD_MARGIN`).
+    """
+    x = jax.lax.stop_gradient(position)
+    d = jnp.sqrt(jnp.sum((x - reference) ** 2, axis=-1))
+    q = jnp.where(reach > 0, d + jax.lax.stop_gradient(reach), 0.0)
+    first = jnp.argmax(q)
+    top2 = q[first] + jnp.max(jnp.where(jnp.arange(q.shape[0]) == first, 0.0, q))
+    return ~(top2 < (1.0 - REBUILD_MARGIN) * radius)
 
 
 def required_cutoff(config: Config, state: ParticleState, gravity=9.81) -> float:
@@ -180,6 +227,9 @@ def allocate(
     mult = capacity_multiplier or config.neighbor_capacity_multiplier
     fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
                       str(state.position.dtype))
+    rebuild = None if all_pairs else _neighbor_fn(
+        tuple(box.tolist()), cutoff + skin, 0.0, mult, use_cells,
+        str(state.position.dtype)).update
     with jax_md_quiet():
         nl = fn.allocate(state.position, extra_capacity=extra_capacity)
     # jax-md builds a fresh cell-list closure per allocation; reuse one per setting
@@ -188,7 +238,8 @@ def allocate(
     if nl.cell_list_fn is not None:
         nl = dataclasses.replace(nl, cell_list_fn=_CELL_FNS.setdefault(key,
                                                                         nl.cell_list_fn))
-    return Neighbors(nl=nl, cutoff=cutoff, skin=skin, all_pairs=all_pairs)
+    return Neighbors(nl=nl, cutoff=cutoff, skin=skin, all_pairs=all_pairs,
+                     rebuild=rebuild)
 
 
 _CELL_FNS: dict = {}
@@ -198,7 +249,10 @@ SMALL = 64
 @functools.lru_cache(maxsize=64)
 def _neighbor_fn(box, cutoff, skin, mult, use_cells, dtype):
     """One jax-md neighbour function per setting, so that re-allocating a list of the
-    same shape reuses its update function and does not recompile the step."""
+    same shape reuses its update function and does not recompile the step.
+
+    ``skin`` 0 gives jax-md's function that rebuilds at every call (the
+    unconditional rebuild of :meth:`Neighbors.update`, list radius ``cutoff``)."""
     partition, space = jax_md_modules()  # imported only where a run starts
 
     displacement, _ = space.free()

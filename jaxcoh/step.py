@@ -134,9 +134,9 @@ def make_counts(config: Config):
     n_all = max(config.capacity * (config.capacity - 1) // 2, 1)
 
     def counts(params: Params, state: ParticleState, nbrs: Neighbors):
-        nbrs = nbrs.update(state.position)
         b, _, _ = _start(config, path, params, state)
         travel = broad.reach(path, b, config.dt)
+        nbrs = nbrs.update(state.position, broad.list_reach(b.radius, b.alive, travel))
         cand = broad.candidates(nbrs.idx, b.x, b.radius, b.alive, travel,
                                 max(config.pairs, min(n_all, nbrs.idx.shape[1] + 1)))
         slack = resting.end_slack(b.radius, b.v_rest, cand, config.overlap_tolerance,
@@ -162,12 +162,13 @@ def make_step(config: Config):
     sweeps = config.projection_iterations
 
     def step(params: Params, state: ParticleState, nbrs: Neighbors):
-        nbrs = nbrs.update(state.position)
         b, key, bridge_key = _start(config, path, params, state)
         bx = box.astype(b.x.dtype)
 
-        # Broad phase: candidate pairs that can touch within the step (one pass).
+        # Broad phase: candidate pairs that can touch within the step (one pass),
+        # from a list rebuilt only when it may miss one of them.
         travel = broad.reach(path, b, dt)
+        nbrs = nbrs.update(state.position, broad.list_reach(b.radius, b.alive, travel))
         cand = broad.candidates(nbrs.idx, b.x, b.radius, b.alive, travel, config.pairs)
         ub = (None if bridge_key is None else
               jax.random.uniform(bridge_key, (config.pairs,), b.x.dtype))

@@ -24,11 +24,15 @@ if os.environ.get("JAXCOH_TEST_XLA_DEFAULT") == "1":
 elif "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                " --xla_backend_optimization_level=0").strip()
-# The classic CPU emitters, as jaxcoh's own programs use (jaxcoh.compiling): also for
-# the steps the tests jit themselves, and for the subprocesses (they inherit it).
+# The classic CPU emitters and no YNNPACK reductions, as jaxcoh's own programs use
+# (jaxcoh.compiling): also for the steps the tests jit themselves, and for the
+# subprocesses (they inherit it).
 if "xla_cpu_use_fusion_emitters" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
                                " --xla_cpu_use_fusion_emitters=false").strip()
+if "xla_cpu_experimental_ynn_fusion_type" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") +
+                               " --xla_cpu_experimental_ynn_fusion_type=").strip()
 
 import jax  # noqa: E402
 

@@ -156,6 +156,36 @@ def test_tio2_pair_agglomerates_and_merge_bookkeeping():
                                atol=1e-9 * abs(w_expected[2]))
 
 
+def test_unequal_pair_merges_into_the_heavier_slot():
+    """The agglomerate takes the heavier body's slot (here slot 1, so not the lower
+    index): its centre moves least. Mass, primaries and momentum are conserved, the
+    merged centre is the centre of mass at impact (PHYSICS.md 6), and the lighter
+    slot is dead with nothing left moving in it."""
+    cfg = jc.Config(dim=3, box=(1e-3,) * 3, dt=1e-6, capacity=2, drag="none",
+                    criterion="kh_impulse")
+    p = no_fluid(dim=3, gravity=False, restitution=E, friction=0.3)
+    r = np.array([0.4e-6, 0.5e-6])
+    m = RHO * 4.0 / 3.0 * math.pi * r**3
+    v = 0.05  # closing speed, well below v_crit of the pair (~0.15 m/s)
+    gap = 0.3 * v * cfg.dt
+    x0 = np.array([[0.5e-3 - r[0] - gap / 2, 0.5e-3, 0.5e-3],
+                   [0.5e-3 + r[1] + gap / 2, 0.5e-3, 0.5e-3]])
+    v0 = np.array([[v * m[1] / m.sum(), 0.0, 0.0], [-v * m[0] / m.sum(), 0.0, 0.0]])
+    st = jc.init_state(cfg, p, x0, r, velocity=v0)
+    s, tot, _ = compiled_rollout(cfg, 3)(p, st, jc.allocate(cfg, st))
+    assert int(tot.merges) == 1
+    assert np.asarray(s.alive).tolist() == [False, True]
+    assert np.asarray(s.n_primary).tolist() == [0, 2]
+    assert float(s.mass[1]) == pytest.approx(m.sum(), rel=1e-12)
+    assert float(s.radius[1]) == pytest.approx((r**3).sum() ** (1 / 3), rel=1e-12)
+    # Zero total momentum at the start: the agglomerate is at rest at the centre of
+    # mass, which did not move.
+    np.testing.assert_allclose(np.asarray(s.velocity), 0.0, atol=1e-12 * v)
+    com = (m[:, None] * x0).sum(0) / m.sum()
+    np.testing.assert_allclose(np.asarray(s.position[1]), com, rtol=0, atol=1e-9 * r[0])
+    np.testing.assert_array_equal(np.asarray(s.spin[0]), 0.0)
+
+
 def _outcomes_from(cfg, batch):
     one = jax.tree.map(lambda a: a[0], batch)
     lst = jc.allocate(cfg, one.replace(radius=one.radius * 1.5,

@@ -37,6 +37,62 @@ def test_neighbour_candidates_equal_brute_force(dim):
     assert nb.brute_force_pairs(moved, 0.05) <= nb.listed_pairs(upd)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
+    """``Neighbors.update(x, reach)`` keeps the list unless a pair within
+    reach_a + reach_b may be missing (neighbors.needs_rebuild), and rebuilds it then.
+
+    Moves from 0.2 to 4 times half the skin, with reaches of up to a quarter of the
+    cutoff: every kept list holds every pair that can touch (brute force), a rebuilt
+    list is jax-md's list at the new positions, and every move within jax-md's own
+    rule (half the skin, reach within the cutoff) keeps the list. Bodies that jump by
+    more than half the skin (a merge moves its slot to the centre of mass) keep it
+    while the reaches leave room, which jax-md's rule would rebuild."""
+    n, cut, skin = 400, 0.05, 0.02
+    box = (1.0,) * dim
+    r = np.full(n, 0.004)
+    pos = initial.place(r, box, rng=dim)
+    cfg = jc.Config(dim=dim, box=box, dt=1e-3, capacity=n)
+    st = jc.init_state(cfg, jc.Params.tio2(dim=dim), pos, r)
+    lst = jc.allocate(cfg, st, cutoff=cut, skin=skin)
+    assert not lst.all_pairs and lst.radius == pytest.approx(cut + skin)
+    update = jax.jit(lambda l, x, q: l.update(x, q))
+    pos = np.asarray(lst.nl.reference_position)
+    rng = np.random.default_rng(dim)
+    kept = rebuilt = jumps_kept = 0
+    for trial in range(24):
+        move = (0.2 + 3.8 * trial / 23) * skin / 2
+        step = rng.normal(size=pos.shape)
+        step *= move * rng.uniform(0, 1, (n, 1)) / np.linalg.norm(step, axis=1)[:, None]
+        moved = np.clip(pos + step, 0.01, 0.99)
+        reach = rng.uniform(0.004, 0.25 * cut, n)
+        out = update(lst, jnp.asarray(moved), jnp.asarray(reach))
+        assert not bool(out.did_overflow)
+        ref = np.asarray(out.nl.reference_position)
+        d = np.linalg.norm(moved[:, None] - moved[None], axis=-1)
+        can_touch = {(i, j) for i, j in zip(*np.nonzero(np.triu(
+            d <= reach[:, None] + reach[None], k=1)), strict=True)}
+        if np.array_equal(ref, pos):
+            kept += 1
+            assert can_touch <= nb.listed_pairs(out)
+            jumps_kept += np.linalg.norm(moved - pos, axis=1).max() > skin / 2
+        else:
+            rebuilt += 1
+            np.testing.assert_array_equal(ref, moved)
+            assert nb.listed_pairs(out) == nb.brute_force_pairs(moved, cut + skin)
+            assert can_touch <= nb.listed_pairs(out)
+        jaxmd_keeps = (np.linalg.norm(moved - pos, axis=1).max() <= skin / 2
+                       and 2 * reach.max() <= cut)
+        assert not (jaxmd_keeps and not np.array_equal(ref, pos))
+    assert kept >= 4 and rebuilt >= 4 and jumps_kept >= 1, (kept, rebuilt, jumps_kept)
+    # A dead slot (reach 0) never forces a rebuild, wherever it is.
+    far = pos.copy()
+    far[0] = [0.99] * dim
+    out = update(lst, jnp.asarray(far), jnp.asarray(np.where(np.arange(n) == 0, 0.0,
+                                                               0.004)))
+    np.testing.assert_array_equal(np.asarray(out.nl.reference_position), pos)
+
+
 def test_all_pairs_list_holds_every_pair_wherever_the_bodies_go():
     """Up to ``neighbors.SMALL`` slots the list holds every pair of slots (the dead
     one too) and the step keeps it as it is (no rebuild): bodies moved anywhere in
