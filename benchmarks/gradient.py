@@ -33,7 +33,7 @@ sys.path.insert(0, os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 
 import jaxcoh as jc  # noqa: E402
 from benchmarks import common  # noqa: E402
-from jaxcoh import initial  # noqa: E402
+from jaxcoh import compiling, initial  # noqa: E402
 from jaxcoh.simulate import rollout  # noqa: E402
 
 
@@ -73,17 +73,17 @@ def case(n: int, steps: int, time_steps: int | None = None) -> dict:
 
     theta = jnp.asarray([params.restitution, 1.0])
     v0 = state.velocity
-    grad_of = {ck: jax.jit(jax.value_and_grad(
+    grad_of = {ck: compiling.jit(jax.value_and_grad(
         lambda t, v, ck=ck, m=steps: loss(t, v, m, ck), argnums=(0, 1)))
         for ck in (True, False)}
     compiled = {ck: grad_of[ck].lower(theta, v0).compile() for ck in (True, False)}
     mem = {ck: _mb(compiled[ck]) for ck in (True, False)}
 
-    fwd = jax.jit(lambda t, v: loss(t, v, k, True))
+    fwd = compiling.jit(lambda t, v: loss(t, v, k, True))
     if k == steps:
         grd = compiled[True]
     else:
-        grd = jax.jit(jax.value_and_grad(lambda t, v: loss(t, v, k, True),
+        grd = compiling.jit(jax.value_and_grad(lambda t, v: loss(t, v, k, True),
                                          argnums=(0, 1)))
     t_f = common.median_time(lambda: jax.block_until_ready(fwd(theta, v0)), 1)
     t_g = common.median_time(lambda: jax.block_until_ready(grd(theta, v0)), 1)

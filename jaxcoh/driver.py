@@ -384,6 +384,7 @@ class Driver:
         """Run chunks ``k .. n_chunks - 1``; returns the wall time (s)."""
         start = _time.perf_counter()
         k0 = k
+        first_done = None  # when the first chunk (which compiles) was accepted
         while k < n_chunks:
             t_chunk = _time.perf_counter()
             new, tot, rec = self.advance()
@@ -416,9 +417,16 @@ class Driver:
             self.resize(k, n_chunks, tot, t_chunk)
             self.after_chunk(k, n_chunks)
             if self.progress is not None:
-                elapsed = _time.perf_counter() - start
+                now = _time.perf_counter()
                 done = k * self.chunk_steps
-                rate = (k - k0) * self.chunk_steps / max(elapsed, 1e-12)
+                # The rate of the run after its first chunk, which compiles (a later
+                # recompile is in it); until then, the rate including the compile.
+                if first_done is None:
+                    first_done = now
+                    rate = (k - k0) * self.chunk_steps / max(now - start, 1e-12)
+                else:
+                    rate = (k - k0 - 1) * self.chunk_steps / max(now - first_done,
+                                                                 1e-12)
                 total_steps = n_chunks * self.chunk_steps
                 self.progress(dict(steps=done, total_steps=total_steps,
                                    time=self.sim_time(), rate=rate,

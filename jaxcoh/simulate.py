@@ -261,7 +261,8 @@ def run(
       chunk_steps: steps per compiled chunk (the unit of overflow recovery).
       record_every: record a frame every that many steps (divides chunk_steps).
       progress: called after each chunk with a dict (steps, total_steps, time,
-        rate in steps/s, eta in s, members = 1: :class:`jaxcoh.driver.Driver`);
+        rate in steps/s (after the first chunk, which compiles: the run's own
+        speed), eta in s, members = 1: :class:`jaxcoh.driver.Driver`);
         ``True`` prints one updating line on stderr (:func:`print_progress`).
       runner: a :class:`Runner` to reuse compiled chunks.
       max_reallocations: give up growing the neighbour list after this many tries.

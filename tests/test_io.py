@@ -3,6 +3,7 @@ text); checkpoint-resume bit-identity; same seed, same result."""
 
 import dataclasses
 import json
+import time
 import xml.etree.ElementTree as ET
 
 import numpy as np
@@ -174,19 +175,28 @@ def test_same_seed_same_result_other_seed_differs(small):
 
 def test_progress_reports_steps_time_rate_eta(small):
     case, config, params, state, runner = small
-    seen = []
-    simulate.run(config, params, state, 20, chunk_steps=10, record_every=5,
-                 runner=runner, progress=seen.append)
-    assert [p["steps"] for p in seen] == [10, 20]
+    seen, when = [], []
+
+    def note(p):
+        when.append(time.perf_counter())
+        seen.append(p)
+
+    simulate.run(config, params, state, 30, chunk_steps=10, record_every=5,
+                 runner=runner, progress=note)
+    assert [p["steps"] for p in seen] == [10, 20, 30]
     assert seen[-1]["eta"] == 0 and seen[0]["rate"] > 0
-    assert seen[-1]["time"] == pytest.approx(20 * config.dt)
+    assert seen[-1]["time"] == pytest.approx(30 * config.dt)
+    # After the first chunk (which compiles) the rate is the run's own: the later
+    # chunks' steps over their wall time, not over the time since the start.
+    assert seen[2]["rate"] == pytest.approx(20 / (when[2] - when[0]), rel=0.1)
+    assert seen[1]["eta"] == pytest.approx(10 / seen[1]["rate"])
     import io as _io
 
     buf = _io.StringIO()
     show = simulate.print_progress(buf, min_interval=0)
     for p in seen:
         show(p)
-    assert "step 20/20" in buf.getvalue() and "ETA" in buf.getvalue()
+    assert "step 30/30" in buf.getvalue() and "ETA" in buf.getvalue()
 
 
 def test_run_from_previous_run(saved, tmp_path):
