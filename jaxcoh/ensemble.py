@@ -237,7 +237,7 @@ def allocate(
     if cutoff is None and config.cutoff is None:
         cutoff = max(nb.required_cutoff(config, s) for s in members)
     cutoff = cutoff or config.cutoff
-    skin = skin or config.skin or 0.5 * cutoff
+    skin = skin or config.skin or nb.default_skin(config, cutoff)
     first = nb.allocate(config, members[0], cutoff=cutoff, skin=skin,
                         capacity_multiplier=capacity_multiplier,
                         extra_capacity=extra_capacity)

@@ -201,7 +201,7 @@ def allocate(
       config: static settings (box, capacity, cutoff/skin defaults).
       state: the particles.
       cutoff: pair cutoff (m); default ``config.cutoff`` or :func:`required_cutoff`.
-      skin: rebuild shell (m); default ``config.skin`` or 0.5 cutoff.
+      skin: rebuild shell (m); default ``config.skin`` or :func:`default_skin`.
       capacity_multiplier: head-room of the pair buffer.
       extra_capacity: extra pair slots *per particle* beyond jax-md's estimate
         (jax-md's sparse formats multiply it by the number of particles); default 1,
@@ -212,7 +212,7 @@ def allocate(
     box = np.asarray(config.box, dtype=np.float64)
     chosen = cutoff or config.cutoff
     cutoff = float(chosen or required_cutoff(config, state))
-    skin = float(skin or config.skin or 0.5 * cutoff)
+    skin = float(skin or config.skin or default_skin(config, cutoff))
     diag = float(np.linalg.norm(box))
     # Up to SMALL slots every pair is listed (at most ~2000 pairs): no cutoff to
     # outgrow, however fast the bodies or large the agglomerates become.
@@ -244,6 +244,21 @@ def allocate(
 
 _CELL_FNS: dict = {}
 SMALL = 64
+#: The default skin, as a fraction of the cutoff (:func:`default_skin`): 0.5, and 1.0
+#: from :data:`LARGE` slots up.
+SKIN, SKIN_LARGE, LARGE = 0.5, 1.0, 4096
+
+
+def default_skin(config: Config, cutoff: float) -> float:
+    """The skin (m) when none is given: half the cutoff, or the whole cutoff from
+    :data:`LARGE` slots up.
+
+    A larger skin lists more pairs (the broad phase passes over them every step) and
+    rebuilds less often. Measured side by side (benchmarks/README.md, float32, 2 CPU
+    cores): at N = 1e4 the whole cutoff made the step 20 % (2-D) and 36 % (3-D)
+    faster, at N = 1e3 (2-D) 5 % slower, and the 300-body demo 8 % slower.
+    """
+    return (SKIN_LARGE if config.capacity >= LARGE else SKIN) * cutoff
 
 
 @functools.lru_cache(maxsize=64)
