@@ -48,11 +48,11 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 # file at the end (longest-processing-time-first scheduling). Order from per-test
 # timings on this 2-core machine; files not listed keep their order after these.
 _HEAVY_FIRST = (
-    "test_calibrate.py", "test_step.py", "test_coagulation.py",
-    "test_calibrate_gradients.py", "test_status.py", "test_agglomerate.py",
-    "test_brownian.py", "test_closed_forms.py", "test_float32.py", "test_ensemble.py",
-    "test_notebooks.py", "test_xla_default.py", "test_jkr.py", "test_compile_once.py",
-    "test_cli.py", "test_wall_cohesion.py", "test_contact.py", "test_demo.py",
+    "test_calibrate.py", "test_step.py", "test_calibrate_gradients.py",
+    "test_coagulation.py", "test_agglomerate.py", "test_float32.py", "test_status.py",
+    "test_closed_forms.py", "test_notebooks.py", "test_xla_default.py",
+    "test_ensemble.py", "test_brownian.py", "test_jkr.py", "test_cli.py",
+    "test_compile_once.py", "test_wall_cohesion.py", "test_demo.py", "test_contact.py",
 )
 
 

@@ -93,6 +93,29 @@ def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
     np.testing.assert_array_equal(np.asarray(out.nl.reference_position), pos)
 
 
+def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above():
+    """neighbors.default_skin: half the cutoff below ``LARGE`` slots, the whole cutoff
+    from there on, for a single list and for an ensemble's lists alike; a skin the
+    config names is kept."""
+    from jaxcoh import ensemble
+
+    for n in (nb.LARGE - 1, nb.LARGE):
+        box = (0.02, 0.02)
+        r = np.full(n, 2e-5)
+        cfg = jc.Config(dim=2, box=box, dt=1e-4, capacity=n)
+        p = jc.Params.tio2(2)
+        st = jc.init_state(cfg, p, initial.place(r, box, rng=1), r)
+        want = (1.0 if n >= nb.LARGE else 0.5)
+        lst = jc.allocate(cfg, st)
+        assert not lst.all_pairs and lst.skin == pytest.approx(want * lst.cutoff)
+        if n >= nb.LARGE:
+            batch = jax.tree.map(lambda a: jnp.stack([a, a]), st)
+            lists = ensemble.allocate(cfg, batch)
+            assert lists.skin == pytest.approx(want * lists.cutoff)
+        named = jc.allocate(cfg.replace(skin=0.3 * lst.cutoff), st, cutoff=lst.cutoff)
+        assert named.skin == pytest.approx(0.3 * lst.cutoff)
+
+
 def test_all_pairs_list_holds_every_pair_wherever_the_bodies_go():
     """Up to ``neighbors.SMALL`` slots the list holds every pair of slots (the dead
     one too) and the step keeps it as it is (no rebuild): bodies moved anywhere in
