@@ -14,11 +14,11 @@ other backends ignore it.
 to YNNPACK. jaxlib 0.10 does so by default for every ``jnp.sum(a * b, axis=-1)``
 over the 2 or 3 components of a vector, and each becomes a separate kernel that
 breaks the fusion around it: a dot product and a norm over 5236 2-D vectors took
-54 us instead of 6 us, and the step spent most of its time in such kernels. Without
-them the step runs 1.7-2.5x faster (``benchmarks/throughput.py``, 2-D and 3-D,
-N = 1e3 and 1e4; at XLA level 0 too) and compiles in the same time. jax-md's
-soft-sphere step gains less from it (1.0-1.6x); the throughput benchmark compiles
-it both ways and compares with the faster.
+54 us instead of 6 us. Without them the step runs 1.1-1.7x faster (side by side,
+ms a step: 2-D N = 1e3 0.81 -> 0.74, 2-D N = 1e4 17.2 -> 11.5, 3-D N = 1e4
+40.0 -> 24.0; faster at XLA level 0 too; benchmarks/README.md) and compiles in the
+same time. jax-md's soft-sphere step changes by 0.94-1.6x; the throughput benchmark
+compiles it both ways and compares with the faster.
 
 ``jit(fn, **options)`` is ``jax.jit`` with :data:`COMPILER_OPTIONS` (plus
 ``options``); the host drivers, ensembles and calibration compile through it. A
