@@ -18,7 +18,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxcoh import response, schedule, toi
+from jaxcoh import response, schedule, tangents, toi
 from jaxcoh.flight import Bodies, take
 
 INF = jnp.inf
@@ -245,7 +245,10 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
 
             return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
 
-        b, tally, _ = jax.lax.fori_loop(0, count, body, (b, tally, jnp.asarray(False)))
+        # Event times and the tallies depend on what the paths do (jaxcoh.tangents).
+        tp, tally = tangents.instantiate((b.tp, tally), (b.x, b.v))
+        b, tally, _ = jax.lax.fori_loop(0, count, body, (b.replace(tp=tp), tally,
+                                                         jnp.asarray(False)))
         return b, tally
 
     b, tally = rounds(config.n_rounds, True, not config.wall_rounds, b, tally)

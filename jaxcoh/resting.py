@@ -24,7 +24,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxcoh import contact
+from jaxcoh import contact, tangents
 
 #: Contacts within this fraction of r_i + r_j (of r at a wall) count as touching for
 #: the resting decision: only a contact that persists from the step start (or one the
@@ -166,8 +166,9 @@ def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
     def body(_, carry):
         return jax.lax.cond(carry[-1], sweep, lambda c: c, carry)
 
-    carry = (q, jnp.zeros_like(q), jnp.zeros_like(mi), jnp.any(lo | hi, axis=-1),
-             jnp.asarray(True))
+    # The sums start at zero but follow q (jaxcoh.tangents: one trace of the sweep).
+    sums = tangents.instantiate((jnp.zeros_like(q), jnp.zeros_like(mi)), q)
+    carry = (q, *sums, jnp.any(lo | hi, axis=-1), jnp.asarray(True))
     q, wall_dq, pair_fn, _, _ = jax.lax.fori_loop(0, sweeps, body, carry)
     q, dq = walls(q)
     return q, wall_dq + dq, pair_fn

@@ -20,7 +20,7 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
-from jaxcoh import compiling, driver
+from jaxcoh import compiling, driver, tangents
 from jaxcoh import neighbors as nb
 from jaxcoh.config import Config
 from jaxcoh.driver import CUMULATIVE, REGROW_BITS, grow_buffers  # noqa: F401 (API)
@@ -94,6 +94,12 @@ def rollout(
         return (s, n, accumulate(tot, info)), None
 
     one_fn = jax.checkpoint(one) if checkpoint else one
+    # The carries whose tangents the parameters reach (jaxcoh.tangents); radius
+    # and mass change only by merges (discrete), the list and the time not at all.
+    moving = tangents.instantiate((state.position, state.velocity, state.spin, total0),
+                                  params)
+    state = state.replace(position=moving[0], velocity=moving[1], spin=moving[2])
+    total0 = moving[3]
 
     if not record_every:
         (state, nbrs, total), _ = jax.lax.scan(one_fn, (state, nbrs, total0), None,

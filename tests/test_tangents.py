@@ -1,0 +1,96 @@
+"""jaxcoh.tangents: loop carries get tangents before the loop, so JAX linearises a
+loop body once instead of once per carry that turns out to depend on the inputs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from jax._src.interpreters import ad  # the fixpoint's linearisation (counted below)
+
+import jaxcoh as jc
+from jaxcoh import simulate, tangents
+from tests._util import ballistic_config, no_fluid
+
+
+def _geometric(e, instantiate):
+    """sum over 4 steps of a_k, a_k = e^k: 1 + e + e^2 + e^3 (per component)."""
+    carry = (jnp.ones(3), jnp.zeros(3), jnp.zeros((), jnp.int32))
+    if instantiate:
+        carry = tangents.instantiate(carry, e)
+
+    def body(c, _):
+        a, s, k = c
+        return (a * e, s + a, k + 1), None
+
+    (_, s, k), _ = jax.lax.scan(body, carry, None, length=4)
+    return jnp.sum(s) + 0.0 * k
+
+
+def _count_linearisations(monkeypatch, fn, *args):
+    calls = []
+    orig = ad.linearize_jaxpr
+
+    def counted(*a, **k):
+        calls.append(1)
+        return orig(*a, **k)
+
+    monkeypatch.setattr(ad, "linearize_jaxpr", counted)
+    jax.make_jaxpr(jax.grad(fn))(*args)
+    monkeypatch.setattr(ad, "linearize_jaxpr", orig)
+    return len(calls)
+
+
+@pytest.mark.parametrize("e", [0.5, 0.9])
+def test_values_gradients_and_jvp_are_the_closed_form(e):
+    value = 3.0 * (1 + e + e**2 + e**3)
+    slope = 3.0 * (1 + 2 * e + 3 * e**2)
+    for inst in (False, True):
+        v, g = jax.value_and_grad(_geometric)(e, inst)
+        _, t = jax.jvp(lambda x, inst=inst: _geometric(x, inst), (e,), (1.0,))
+        np.testing.assert_allclose([v, g, t], [value, slope, slope], rtol=1e-6)
+
+
+def test_the_scan_is_linearised_once(monkeypatch):
+    without = _count_linearisations(monkeypatch, lambda e: _geometric(e, False), 0.5)
+    with_ = _count_linearisations(monkeypatch, lambda e: _geometric(e, True), 0.5)
+    # Without: the running sum gains a tangent after the first linearisation, so
+    # the body is linearised again (and once more to confirm the fixpoint).
+    assert without == with_ + 2, (without, with_)
+
+
+def test_an_infinite_cotangent_does_not_reach_the_anchor():
+    # d sqrt(x)/dx is infinite at 0: a coupling 0 * tangent would give 0 * inf = NaN.
+    g = jax.grad(lambda e: jnp.sum(jnp.sqrt(tangents.instantiate(jnp.zeros(2), e))))(1.0)
+    assert g == 0.0
+
+
+def test_outside_differentiation_it_is_the_identity():
+    tree = dict(x=jnp.arange(3.0), n=jnp.arange(3))
+    out = jax.jit(tangents.instantiate)(tree, jnp.ones(()))
+    assert out["n"].dtype == tree["n"].dtype
+    np.testing.assert_array_equal(out["x"], tree["x"])
+    np.testing.assert_array_equal(out["n"], tree["n"])
+
+
+def test_a_rollout_linearises_its_step_once(monkeypatch):
+    """The rollout's scan over steps: one linearisation of the step, not three, for
+    a start that does not depend on the parameters (the usual fit)."""
+    config = ballistic_config(dim=2, box=(1.0, 1.0), dt=1e-3)
+    params = no_fluid(2, restitution=0.8)
+    state = jc.init_state(config, params, np.array([[0.5, 0.0105]]), np.array([0.01]),
+                          velocity=np.array([[0.0, -1.0]]))
+    nbrs = jc.allocate(config, state)
+    step = jc.make_step(config)
+
+    def loss(e):
+        s, _, _, _ = simulate.rollout(step, params.replace(restitution=e), state, nbrs, 3)
+        return s.velocity[0, 1]
+
+    with_ = _count_linearisations(monkeypatch, loss, 0.8)
+    monkeypatch.setattr(tangents, "instantiate", lambda tree, anchor: tree)
+    without = _count_linearisations(monkeypatch, loss, 0.8)
+    assert with_ < without, (with_, without)
+    # One bounce in the first step (gap 0.5 mm at 1 m/s): v_end = e v_impact - g t,
+    # so dv_end/de = v_impact = 1 m/s + g (0.5 ms) = 1.005 m/s.
+    g = jax.grad(loss)(0.8)
+    assert g == pytest.approx(1.0 + 9.81 * 5e-4, rel=1e-3)
