@@ -220,16 +220,6 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
     return b, tally, n_pair + n_wall
 
 
-#: Each round of the rounds loop is rematerialised in the reverse pass
-#: (``jax.checkpoint``): the loop then keeps a round's inputs per iteration, not
-#: every intermediate of its time of impact, schedule and response (for a ``cond``,
-#: the union of both branches', zeros where the round was skipped), and the reverse
-#: pass recomputes only the rounds that ran. Side by side (``gradient.py``'s
-#: 100-body gas, 300 steps, float64): gradient 0.54 -> 0.29 s, its compile
-#: 29 -> 22 s; the forward pass is unchanged.
-_remat = jax.checkpoint
-
-
 def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near,
                tally: Tally):
     """``config.n_rounds`` pair-and-wall rounds, then ``config.wall_rounds`` wall-only
@@ -253,7 +243,7 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
                                                    with_pairs, final & (i == count - 1))
                 return b, tally, events == 0
 
-            return jax.lax.cond(done, lambda args: (*args, done), _remat(go), (b, tally))
+            return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
 
         # Event times and the tallies depend on what the paths do (jaxcoh.tangents).
         tp, tally = tangents.instantiate((b.tp, tally), (b.x, b.v))

@@ -32,8 +32,10 @@ from jaxcoh import contact, tangents
 CONTACT_GAP = 0.01
 
 
-#: Each sweep is rematerialised in the reverse pass, as a collision round is
-#: (:data:`jaxcoh.events._remat`): gradient a further 5 % faster, its compile 7 %.
+#: Each sweep is rematerialised in the reverse pass (``jax.checkpoint``): the loop
+#: keeps a sweep's inputs per iteration, not every intermediate of both branches of
+#: its ``cond``, and the reverse pass recomputes only the sweeps that ran (gradient of
+#: ``gradient.py``'s 100-body gas over 300 steps 0.74 -> 0.68 s, side by side).
 _remat = jax.checkpoint
 
 
