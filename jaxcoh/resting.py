@@ -34,8 +34,9 @@ CONTACT_GAP = 0.01
 
 #: Each sweep is rematerialised in the reverse pass (``jax.checkpoint``): the loop
 #: keeps a sweep's inputs per iteration, not every intermediate of both branches of
-#: its ``cond``, and the reverse pass recomputes only the sweeps that ran (gradient of
-#: ``gradient.py``'s 100-body gas over 300 steps 0.74 -> 0.68 s, side by side).
+#: its ``cond``, and the reverse pass recomputes only the sweeps that ran. Side by
+#: side (``gradient.py``'s 100-body gas, 300 steps, float64): the gradient's compile
+#: 26.7 -> 23.9 s, its run time unchanged (0.535 -> 0.531 s).
 _remat = jax.checkpoint
 
 
