@@ -73,8 +73,10 @@ def test_outside_differentiation_it_is_the_identity():
 
 
 def test_a_rollout_linearises_its_step_once(monkeypatch):
-    """The rollout's scan over steps: one linearisation of the step, not three, for
-    a start that does not depend on the parameters (the usual fit)."""
+    """The rollout's scan over steps: one linearisation of the step for a start that
+    does not depend on the parameters (the usual fit), where the fixpoint needs more
+    without it (two here, three for compile.py's 64-body case); and the gradient
+    through it is the closed form."""
     config = ballistic_config(dim=2, box=(1.0, 1.0), dt=1e-3)
     params = no_fluid(2, restitution=0.8)
     state = jc.init_state(config, params, np.array([[0.5, 0.0105]]), np.array([0.01]),
@@ -86,11 +88,11 @@ def test_a_rollout_linearises_its_step_once(monkeypatch):
         s, _, _, _ = simulate.rollout(step, params.replace(restitution=e), state, nbrs, 3)
         return s.velocity[0, 1]
 
-    with_ = _count_linearisations(monkeypatch, loss, 0.8)
-    monkeypatch.setattr(tangents, "instantiate", lambda tree, anchor: tree)
-    without = _count_linearisations(monkeypatch, loss, 0.8)
-    assert with_ < without, (with_, without)
     # One bounce in the first step (gap 0.5 mm at 1 m/s): v_end = e v_impact - g t,
     # so dv_end/de = v_impact = 1 m/s + g (0.5 ms) = 1.005 m/s.
     g = jax.grad(loss)(0.8)
     assert g == pytest.approx(1.0 + 9.81 * 5e-4, rel=1e-3)
+    with_ = _count_linearisations(monkeypatch, loss, 0.8)
+    monkeypatch.setattr(tangents, "instantiate", lambda tree, anchor: tree)
+    without = _count_linearisations(monkeypatch, loss, 0.8)
+    assert with_ == 1 and without > with_, (with_, without)
