@@ -233,15 +233,23 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
                                           ub, t_abs, near, tally, with_pairs, final)
             return b, tally
 
+        # Each round is rematerialised in the reverse pass (and only there): the loop
+        # then keeps a round's inputs per iteration, not every intermediate of its
+        # time of impact, schedule and response (for a ``cond``, the union of both
+        # branches', zeros where the round was skipped).
+        @tangents.remat_in_reverse
+        def one_round(b, tally, params, cand, ub, t_abs, near, last):
+            b, tally, events = collision_round(config, law, wall_law, params, path, b,
+                                               cand, ub, t_abs, near, tally, with_pairs,
+                                               last)
+            return b, tally, events == 0
+
         def body(i, carry):
             b, tally, done = carry
 
             def go(args):
-                b, tally = args
-                b, tally, events = collision_round(config, law, wall_law, params, path,
-                                                   b, cand, ub, t_abs, near, tally,
-                                                   with_pairs, final & (i == count - 1))
-                return b, tally, events == 0
+                return one_round(*args, params, cand, ub, t_abs, near,
+                                 final & (i == count - 1))
 
             return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
 

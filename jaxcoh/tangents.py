@@ -16,6 +16,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.extend.core import ClosedJaxpr, Var, jaxpr_as_fun
 
 
 def _is_real(x) -> bool:
@@ -62,3 +63,52 @@ def instantiate(tree, anchor):
     for i, x in zip(real, out, strict=True):
         leaves[i] = x
     return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def remat_in_reverse(f):
+    """``jax.checkpoint(f)`` whose forward program is ``f``'s own.
+
+    Rematerialisation: the reverse pass keeps the call's inputs and recomputes its
+    intermediates. Outside differentiation a checkpoint is inlined, but a bare
+    ``jax.checkpoint`` still changes the program: JAX passes an output that is an
+    input straight through a loop or a ``cond`` (and prunes what only unused outputs
+    need), and cannot see through the checkpoint, so loop carries and fusions
+    change and results can differ in the last bit from ``f``'s (a run with fitted
+    buffers then differs from one with the start's). Here ``f`` is traced once to a
+    jaxpr; its passed-through outputs are returned as the inputs themselves, its
+    unread inputs and dead equations are dropped, and only the rest is
+    checkpointed, so a program that is not differentiated is ``f``'s.
+
+    ``f`` takes pytrees and returns one; it must take every traced value it uses
+    as an argument (so that forwarding sees them).
+    """
+
+    def call(*args):
+        flat, in_tree = jax.tree_util.tree_flatten(args)
+        closed, out_shape = jax.make_jaxpr(
+            lambda *xs: f(*jax.tree_util.tree_unflatten(in_tree, xs)),
+            return_shape=True)(*flat)
+        jaxpr = closed.jaxpr
+        index = {v: k for k, v in enumerate(jaxpr.invars)}
+        forward = [index.get(v) if isinstance(v, Var) else None for v in jaxpr.outvars]
+        made = [k for k, j in enumerate(forward) if j is None]
+        live = {jaxpr.outvars[k] for k in made if isinstance(jaxpr.outvars[k], Var)}
+        eqns = []
+        for eqn in reversed(jaxpr.eqns):
+            if eqn.effects or any(v in live for v in eqn.outvars):
+                live.update(v for v in eqn.invars if isinstance(v, Var))
+                eqns.append(eqn)
+        used = [k for k, v in enumerate(jaxpr.invars) if v in live]
+        # f's program less the passed-through outputs and the unread inputs.
+        pruned = jaxpr.replace(invars=[jaxpr.invars[k] for k in used],
+                               outvars=[jaxpr.outvars[k] for k in made],
+                               eqns=eqns[::-1], debug_info=None)
+        out = jax.checkpoint(jaxpr_as_fun(ClosedJaxpr(pruned, closed.consts)))(
+            *[flat[k] for k in used])
+        made_out = dict(zip(made, out, strict=True))
+        out_flat = [flat[j] if j is not None else made_out[k]
+                    for k, j in enumerate(forward)]
+        return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape),
+                                            out_flat)
+
+    return call

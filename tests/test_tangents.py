@@ -96,3 +96,91 @@ def test_a_rollout_linearises_its_step_once(monkeypatch):
     monkeypatch.setattr(tangents, "instantiate", lambda tree, anchor: tree)
     without = _count_linearisations(monkeypatch, loss, 0.8)
     assert with_ == 1 and without > with_, (with_, without)
+
+
+# ------------------------------------------------------------ remat_in_reverse
+def _chain(a, e, unused):
+    """Eight sines, then a scale: a's intermediates are what a reverse pass keeps."""
+    for _ in range(8):
+        a = jnp.sin(a)
+    return a * e, e
+
+
+def _loop(wrap, e, a0):
+    """Three rounds, each a ``cond`` as in jaxcoh.events.run_rounds."""
+    fn = wrap(_chain)
+
+    def body(i, c):
+        a, e = c
+        return jax.lax.cond(i >= 0, fn, lambda a, e, u: (a, e), a, e, a0)
+
+    a, _ = jax.lax.fori_loop(0, 3, body, (a0, e))
+    return jnp.sum(a)
+
+
+def _sin8(a):
+    for _ in range(8):
+        a = np.sin(a)
+    return a
+
+
+def test_remat_in_reverse_values_gradient_and_jvp_are_the_closed_form():
+    """a_{k+1} = e sin^8(a_k), three times; d/de by the chain rule in closed form."""
+    a0, e = np.linspace(0.1, 1.0, 5), 0.7
+    a1 = e * _sin8(a0)
+    a2 = e * _sin8(a1)
+    a3 = e * _sin8(a2)
+
+    def d_sin8(a):  # derivative of sin^8 at a
+        d = np.ones_like(a)
+        for _ in range(8):
+            d, a = d * np.cos(a), np.sin(a)
+        return d
+
+    da1 = _sin8(a0)
+    da2 = _sin8(a1) + e * d_sin8(a1) * da1
+    da3 = _sin8(a2) + e * d_sin8(a2) * da2
+    for wrap in (lambda f: f, tangents.remat_in_reverse):
+        v, g = jax.value_and_grad(_loop, argnums=1)(wrap, e, jnp.asarray(a0))
+        _, t = jax.jvp(lambda x, wrap=wrap: _loop(wrap, x, jnp.asarray(a0)), (e,), (1.0,))
+        np.testing.assert_allclose([v, g, t], [a3.sum(), da3.sum(), da3.sum()],
+                                   rtol=1e-12)
+
+
+def _residual_bytes(wrap):
+    a0 = jnp.linspace(0.1, 1.0, 1000)
+    _, f_jvp = jax.linearize(lambda e: _loop(wrap, e, a0), 0.7)
+    return sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(f_jvp))
+
+
+def test_remat_in_reverse_keeps_the_inputs_not_the_intermediates():
+    """Linearised, the loop keeps each round's input (3 x 1000 values), not the
+    eight sines of each round (and their cosines)."""
+    plain, remat = _residual_bytes(lambda f: f), _residual_bytes(tangents.remat_in_reverse)
+    per_round = 1000 * 8
+    assert plain >= 3 * 8 * per_round, plain
+    assert remat <= 3 * 2 * per_round, remat
+
+
+def test_remat_in_reverse_forwards_and_prunes_as_the_function_does():
+    """A ``cond`` passes an output that is an input straight through (JAX forwards
+    it), with the function as with the wrapped one; a bare jax.checkpoint hides it.
+    The input the function does not read is not an input of the checkpoint."""
+    def f(a, lam, unused):
+        return a * jnp.sin(lam), lam
+
+    remat = jax.make_jaxpr(jax.checkpoint(jnp.sin))(1.0).jaxpr.eqns[0].primitive
+
+    def cond_outputs(fn):
+        def prog(a, lam, u, p):
+            return jax.lax.cond(p, fn, lambda a, lam, u: (a, lam), a, lam, u)
+
+        jx = jax.make_jaxpr(prog)(jnp.ones(3), jnp.ones(3), jnp.ones(3), True)
+        (c,) = [q for q in jx.jaxpr.eqns if q.primitive.name == "cond"]
+        inner = jax.make_jaxpr(fn)(jnp.ones(3), jnp.ones(3), jnp.ones(3)).jaxpr
+        checkpoints = [q for q in inner.eqns if q.primitive is remat]
+        return len(c.outvars), [len(q.invars) for q in checkpoints]
+
+    assert cond_outputs(f) == (1, [])
+    assert cond_outputs(tangents.remat_in_reverse(f)) == (1, [2])
+    assert cond_outputs(jax.checkpoint(f)) == (2, [3])
