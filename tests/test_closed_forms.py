@@ -141,7 +141,7 @@ def test_bounce_apexes_at_the_papers_large_dt():
         t0 = math.sqrt(2 * h / G)
         hits = t0 + np.concatenate([[0.0], np.cumsum(2 * e ** np.arange(1, 8) * t0)])
         bounce = np.searchsorted(hits, t)  # impacts before each step end
-        np.testing.assert_allclose(apex[:, k], e ** (2 * bounce) * h, rtol=1e-9)
+        np.testing.assert_allclose(apex[:, k], e ** (2 * bounce) * h, rtol=ROOT_REL)
         impacts += int(np.sum(hits < T))
     assert int(res.totals.wall_collisions) == impacts == 10
     assert int(res.totals.wall_resting) == 0
@@ -196,6 +196,76 @@ def test_wall_gap_roots_against_the_quadratic():
     assert root(-1e-3, 1e-2, -g) == 0.0  # 1e-4 < 2 g 1e-3: cannot get out
     out = math.sqrt(2 * g * 1e-3)
     assert root(-1e-3, 2 * out, -g) > 0.0  # gets out, comes back later
+
+
+#: pair_toi accepts its root after three Newton steps when |f| <= 10 sqrt(eps) R^2
+#: (f = |d|^2 - R^2, about 1.5e-7 relative in float64), and its derivatives are those
+#: of the three steps (measured 1.4e-7 from the implicit function theorem's on the
+#: curved case below): both to 1e-6.
+ROOT_REL = 1e-6
+
+
+def test_pair_contact_time_and_its_derivatives_against_the_closed_form():
+    """toi.pair_toi's root of |d0 + d1 s + d2 s^2 / 2| = R and its derivatives, forward
+    and reverse, against closed forms: a head-on approach that decelerates (a
+    quadratic gap), an oblique straight approach, and an oblique curved one whose
+    root is found by bisection and whose derivatives are the implicit function
+    theorem's, ds/dq = -(df/dq) / (df/ds) with f = |d(s)|^2 - R^2."""
+    from jaxcoh import toi
+
+    def solve(d0, d1, d2, reach):
+        args = [jnp.asarray([x], jnp.float64) for x in (d0, d1, d2)]
+        return toi.pair_toi(*args, jnp.asarray([reach]), jnp.asarray([1.0]),
+                            jnp.asarray([0.0]), 1.0)[0]
+
+    def derivatives(d0, d1, d2, reach):
+        q = [jnp.asarray(x, jnp.float64) for x in (d0, d1, d2, reach)]
+        rev = jax.grad(solve, argnums=(0, 1, 2, 3))(*q)
+        fwd = [jax.jvp(lambda x, k=k: solve(*q[:k], x, *q[k + 1:]), (q[k],),
+                       (jnp.ones_like(q[k]),))[1] for k in range(4)]
+        return float(solve(*q)), [np.asarray(g) for g in rev], [float(t) for t in fwd]
+
+    # head-on: gap D - R - u s + a s^2 / 2
+    big_d, u, a, big_r = 1.0, 2.0, 1.5, 0.4
+    g = big_d - big_r
+    s = (u - math.sqrt(u * u - 2 * a * g)) / a
+    fs = -u + a * s
+    val, rev, fwd = derivatives([big_d, 0.0], [-u, 0.0], [a, 0.0], big_r)
+    assert val == pytest.approx(s, rel=ROOT_REL)
+    want = [[-1 / fs, 0.0], [-s / fs, 0.0], [-0.5 * s * s / fs, 0.0], 1 / fs]  # d1 = -u
+    for got, w in zip(rev, want, strict=True):
+        np.testing.assert_allclose(got, w, rtol=ROOT_REL, atol=1e-12)
+    np.testing.assert_allclose(fwd, [sum(np.ravel(w)) for w in want], rtol=ROOT_REL)
+
+    # oblique straight: s = (D - sqrt(R^2 - h^2)) / u
+    h = 0.25
+    c = math.sqrt(big_r**2 - h * h)
+    s = (big_d - c) / u
+    val, rev, fwd = derivatives([big_d, h], [-u, 0.0], [0.0, 0.0], big_r)
+    assert val == pytest.approx(s, rel=ROOT_REL)
+    np.testing.assert_allclose(rev[0], [1 / u, h / (u * c)], rtol=ROOT_REL)
+    np.testing.assert_allclose(rev[3], -big_r / (u * c), rtol=ROOT_REL)
+
+    # oblique curved: bisection for the root, the implicit function theorem for d/dq
+    d0, d1, d2 = np.array([big_d, h]), np.array([-u, 0.3]), np.array([0.8, -1.2])
+
+    def f(s):
+        d = d0 + d1 * s + 0.5 * d2 * s * s
+        return d @ d - big_r**2
+
+    lo, hi = 0.0, 1.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if f(mid) > 0 else (lo, mid)
+    s = 0.5 * (lo + hi)
+    d = d0 + d1 * s + 0.5 * d2 * s * s
+    fs = 2 * d @ (d1 + d2 * s)
+    want = [-2 * d / fs, -2 * d * s / fs, -d * s * s / fs, 2 * big_r / fs]
+    val, rev, fwd = derivatives(d0, d1, d2, big_r)
+    assert val == pytest.approx(s, rel=ROOT_REL)
+    for got, w in zip(rev, want, strict=True):
+        np.testing.assert_allclose(got, w, rtol=ROOT_REL)
+    np.testing.assert_allclose(fwd, [float(np.sum(w)) for w in want], rtol=ROOT_REL)
 
 
 def test_resting_needs_a_persisting_contact_or_a_bounce_series_inside_the_step():
