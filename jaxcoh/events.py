@@ -233,10 +233,13 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
                                           ub, t_abs, near, tally, with_pairs, final)
             return b, tally
 
-        # Each round is rematerialised in the reverse pass (and only there): the loop
-        # then keeps a round's inputs per iteration, not every intermediate of its
-        # time of impact, schedule and response (for a ``cond``, the union of both
-        # branches', zeros where the round was skipped).
+        # Each round is rematerialised in the reverse pass (tangents.remat_in_reverse;
+        # a program that is not differentiated is the round's own): the loop then
+        # keeps a round's inputs per iteration, not every intermediate of its time of
+        # impact, schedule and response (for a ``cond``, the union of both branches',
+        # zeros where the round was skipped). Side by side (gradient.py's 100-body
+        # gas, 300 steps, float64): gradient 0.549 -> 0.277 s, its compile
+        # 24.7 -> 19.7 s, the forward unchanged (0.048 s).
         @tangents.remat_in_reverse
         def one_round(b, tally, params, cand, ub, t_abs, near, last):
             b, tally, events = collision_round(config, law, wall_law, params, path, b,

@@ -9,6 +9,10 @@ gives a loop's carries tangents before it starts, so the first trace is the
 fixpoint. Values are unchanged and nothing is added to the compiled program: each
 value and each tangent is the input's (zero where it has none) plus a select with a
 constant predicate, which XLA folds away.
+
+:func:`remat_in_reverse` is ``jax.checkpoint`` for a loop body whose forward program
+must stay the body's own (a bare checkpoint hides passed-through outputs from JAX's
+forwarding, and results then differ in the last bit).
 """
 
 from __future__ import annotations
