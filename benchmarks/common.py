@@ -119,6 +119,30 @@ def rollout_runner(config, params, state, nbrs, k: int):
     return go
 
 
+def fitted_rollout_runner(config, params, state, nbrs, k: int, tries: int = 6):
+    """:func:`rollout_runner` with :func:`jaxcoh.simulate.run`'s buffers: the candidate
+    and contact buffers sized from ``state`` and doubled while the ``k``-step rollout
+    overflows them (a pure rollout cannot grow them, and an overflowing one drops
+    pairs: it is neither right nor a fair timing). Returns ``(config, thunk, seconds
+    of the compile and first run)``."""
+    from jaxcoh import simulate
+    from jaxcoh.errors import Status
+
+    overflow = Status.PAIR_OVERFLOW | Status.CONTACT_OVERFLOW
+    config = simulate.sized(config, params, state, nbrs)
+    for _ in range(tries):
+        run = rollout_runner(config, params, state, nbrs, k)
+        t0 = time.perf_counter()
+        _, _, tot = run()
+        first = time.perf_counter() - t0
+        if not Status(int(tot.status)) & overflow:
+            return config, run, first
+        config = config.replace(pair_capacity=2 * config.pairs,
+                                contact_capacity=2 * config.contacts)
+    raise RuntimeError(f"{k}-step rollout still overflows its buffers at "
+                       f"pair_capacity={config.pairs // 2}")
+
+
 def timed(fn) -> float:
     """Seconds of one call of the thunk ``fn`` (which blocks on its result)."""
     t0 = time.perf_counter()

@@ -197,10 +197,8 @@ def jaxcoh_box_runner(n, dt, k):
     """(compiled k-step thunk, compile s) for the jaxcoh box of N particles at dt."""
     config, params, state = box_case(n, dt)
     nbrs = common.allocate(config, state)
-    run = common.rollout_runner(config, params, state, nbrs, k)
-    t0 = time.perf_counter()
-    run()
-    return run, time.perf_counter() - t0
+    _, run, first = common.fitted_rollout_runner(config, params, state, nbrs, k)
+    return run, first
 
 
 def box_speeds(n, lammps_dt, lsteps, jaxcoh_dt, k, repeats):
