@@ -9,13 +9,16 @@ see LAMMPS_NOTES.md), non-cohesive walls, e = 0.9.
 Time steps:
 * LAMMPS: 0.0158 t_c(1 m/s) = 3.6e-11 s, the dt scan of LAMMPS_NOTES.md (a) (1 %
   restitution at v >= 0.1 m/s); ``--lammps-scan`` reruns that scan (minutes).
-* jaxcoh: the largest dt of a ladder whose results agree with a 10x smaller dt on
+* jaxcoh: of the dts of a ladder whose results agree with a 10x smaller dt on
   (1) binary head-on collisions (rebound ratio at 1 and 0.2 m/s within 1 %, stick at
   0.05 m/s), (2) the settling velocity of a lone particle after 5 tau_p (1 %),
   (3) the N = 1000 box over 50 us: pair collisions, merges (10 %: chaotic
   trajectories, counts are statistical) and the mean vertical velocity at the end
   (5 % of the Stokes settling speed g tau_p, or 3 standard errors of the difference
-  where the survivors' residual random velocities make the mean noisier than that).
+  where the survivors' residual random velocities make the mean noisier than that),
+  the two largest (up to the first that fails) are timed and the faster in simulated
+  time per wall second is jaxcoh's dt (a larger dt means more candidate pairs and
+  events a step: the largest is not always the fastest).
 
 Throughput: both timed after setup/compilation on the same start state (LAMMPS: the
 notes' ``run_box``, single process; jaxcoh: a jitted scan of k steps, median of
@@ -150,10 +153,11 @@ def _box_outcome(dt, n=1000, t_end=5e-5):
 
 
 def jaxcoh_dt_scan(ladder, quick=False):
-    """Largest dt of ``ladder`` agreeing with dt/10 on all three checks."""
+    """The dts of ``ladder``, smallest first, that agree with dt/10 on all three
+    checks (up to the first that does not): ``(accepted, rows)``."""
     tau = lc.DENSITY * lc.DIAMETER**2 / (18 * lc.AIR_VISCOSITY)
     v_settle = lc.GRAVITY * tau * (1 - 1.2 / lc.DENSITY)
-    rows, best = [], None
+    rows, accepted = [], []
     for dt in sorted(ladder):
         fine, coarse = dt / 10, dt
         row = dict(dt=dt)
@@ -183,11 +187,10 @@ def jaxcoh_dt_scan(ladder, quick=False):
         row["ok"] = bool(ok)
         rows.append(row)
         log(f"jaxcoh dt={dt:.1e}: ok={ok} {row}")
-        if ok:
-            best = dt
-        else:
+        if not ok:
             break
-    return best, rows
+        accepted.append(dt)
+    return accepted, rows
 
 
 # ------------------------------------------------------------------ throughput
@@ -301,19 +304,27 @@ def main(argv=None):
     out["lammps_dt_source"] = ("dt_scan rerun" if args.lammps_scan else
                                "LAMMPS_NOTES.md dt scan: 0.01 t_c(0.1 m/s)")
 
-    ladder = [1e-6, 1e-5] if args.quick else [1e-7, 1e-6, 1e-5]
-    jaxcoh_dt, scan = jaxcoh_dt_scan(ladder, args.quick)
+    ladder = [1e-6, 3e-6, 1e-5] if args.quick else [1e-7, 1e-6, 3e-6, 1e-5]
+    accepted, scan = jaxcoh_dt_scan(ladder, args.quick)
     out["jaxcoh_dt_scan"] = scan
-    if jaxcoh_dt is None:
-        jaxcoh_dt = min(ladder) / 10
+    if not accepted:
+        accepted = [min(ladder) / 10]
         out["jaxcoh_dt_note"] = "no ladder dt passed; using the smallest / 10"
+    # A jaxcoh step costs more at a larger dt (more candidate pairs, more events a
+    # step), so the largest accurate dt need not be the fastest in simulated time: the
+    # two largest accepted are timed and the faster is jaxcoh's dt.
+    timed_dts = accepted[-2:]
 
     sizes = [(1000, 5000), (10_000, 500)] if args.quick else \
         [(1000, 20_000), (10_000, 2000), (100_000, 200)]
     cases = []
     for n, lsteps in sizes:
         k = int(max(5, min(100, 2e5 // n)))
-        lam, jx = box_speeds(n, lammps_dt, lsteps, jaxcoh_dt, k, repeats)
+        tried = []
+        for dt in timed_dts:
+            lam, jx = box_speeds(n, lammps_dt, lsteps, dt, k, repeats)
+            tried.append((jx["sim_s_per_wall_s"], dt, lam, jx))
+        _, jaxcoh_dt, lam, jx = max(tried, key=lambda t: t[0])
         row = dict(N=n, lammps_dt=lammps_dt, jaxcoh_dt=jaxcoh_dt,
                    lammps_psps=lam["psps"], jaxcoh_psps=jx["psps"],
                    lammps_sim_s_per_wall_s=lam["sim_s_per_wall_s"],
@@ -329,6 +340,9 @@ def main(argv=None):
                    jaxcoh_compile_s=jx["compile_s"], jaxcoh_status=jx["status"],
                    jaxcoh_pair_collisions=jx["pair_collisions"],
                    jaxcoh_merges=jx["merges"], repeats=repeats,
+                   jaxcoh_dt_timed={f"{dt:g}": dict(sim_s_per_wall_s=j["sim_s_per_wall_s"],
+                                                    psps=j["psps"], status=j["status"])
+                                    for _, dt, _, j in tried},
                    timing="interleaved LAMMPS/jaxcoh runs, medians")
         cases.append(row)
         log(f"N={n}: {row}")
