@@ -120,27 +120,37 @@ def rollout_runner(config, params, state, nbrs, k: int):
 
 
 def fitted_rollout_runner(config, params, state, nbrs, k: int, tries: int = 6):
-    """:func:`rollout_runner` with :func:`jaxcoh.simulate.run`'s buffers: the candidate
-    and contact buffers sized from ``state`` and doubled while the ``k``-step rollout
-    overflows them (a pure rollout cannot grow them, and an overflowing one drops
-    pairs: it is neither right nor a fair timing). Returns ``(config, thunk, seconds
-    of the compile and first run)``."""
-    from jaxcoh import simulate
+    """:func:`rollout_runner` with :func:`jaxcoh.simulate.run`'s buffers and list: the
+    candidate and contact buffers sized from ``state``, then buffers and neighbour list
+    regrown by ``simulate.run``'s rule (:func:`jaxcoh.driver.regrowth`) while the
+    ``k``-step rollout ends with an overflow or a cutoff too small for its bodies. A
+    pure rollout cannot grow them itself, and one that ends so may have missed pairs:
+    neither right nor a fair timing. Returns ``(config, nbrs, thunk, seconds of the
+    compile and first run)``; raises if the rollout still fails after ``tries``."""
+    from jaxcoh import driver, simulate
+    from jaxcoh import neighbors as nb
     from jaxcoh.errors import Status
 
-    overflow = Status.PAIR_OVERFLOW | Status.CONTACT_OVERFLOW
+    growable = (Status.PAIR_OVERFLOW | Status.CONTACT_OVERFLOW
+                | Status.NEIGHBOR_OVERFLOW | Status.CUTOFF_TOO_SMALL)
     config = simulate.sized(config, params, state, nbrs)
     for _ in range(tries):
         run = rollout_runner(config, params, state, nbrs, k)
         t0 = time.perf_counter()
         _, _, tot = run()
         first = time.perf_counter() - t0
-        if not Status(int(tot.status)) & overflow:
-            return config, run, first
-        config = config.replace(pair_capacity=2 * config.pairs,
-                                contact_capacity=2 * config.contacts)
-    raise RuntimeError(f"{k}-step rollout still overflows its buffers at "
-                       f"pair_capacity={config.pairs // 2}")
+        status = Status(int(tot.status))
+        if status == Status.OK:
+            return config, nbrs, run, first
+        if status & ~growable:
+            raise RuntimeError(f"{k}-step rollout ended with status {status!r}")
+        grow = driver.regrowth(config, status, int(tot.candidates), int(tot.contacts),
+                               nbrs.cutoff, lambda c=config: nb.required_cutoff(c, state))
+        config = grow.config
+        if grow.relist:
+            nbrs = nb.grow(config, state, nbrs, grow.need_cutoff)
+    raise RuntimeError(f"{k}-step rollout still ends with status {status!r} after "
+                       f"{tries} regrowths")
 
 
 def timed(fn) -> float:

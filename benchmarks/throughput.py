@@ -3,7 +3,12 @@
 Both codes advance the *same* particles (TiO2-like 1 um spheres on a jittered lattice,
 Gaussian velocities) in the *same* box over the *same* jax-md ``OrderedSparse``
 neighbour list (the list jaxcoh allocates: same cutoff, skin, buffer and cell-list
-choice; the soft-sphere step updates that very list object inside its scan). Each
+choice; the soft-sphere step updates that very list object inside its scan). jaxcoh's
+buffers and list are regrown as ``simulate.run`` regrows them until the timed rollout
+ends with status 0 (``benchmarks.common.fitted_rollout_runner``: merged agglomerates
+outgrow the start's cutoff); jax-md is also timed over the start's list
+(``jaxmd_start_list_psps``, ``ratio_vs_start_list``), which its soft spheres do not
+outgrow, since over the regrown list it pays for pairs it does not need. Each
 side is a jitted ``lax.scan`` of ``k`` steps, timed after compilation with
 ``block_until_ready``; the figure is the median of ``--repeats`` calls, the two sides
 interleaved in one process so that machine load hits both alike.
@@ -125,13 +130,21 @@ def steps_for(n, quick):
 
 
 def measure_case(dim, n, quick, repeats):
-    config, params, state, nbrs = make_case(dim, n)
+    config, params, state, start_nbrs = make_case(dim, n)
     k = steps_for(n, quick)
-    rc = common.rollout_runner(config, params, state, nbrs, k)
+    # Buffers and list regrown until the timed rollout ends with status 0 (merged
+    # agglomerates outgrow the start's cutoff: a rollout on the start's list reports
+    # CUTOFF_TOO_SMALL and may miss pairs); jax-md runs over that same list, and
+    # over the start's list too (jax-md's soft spheres need no more: the larger list
+    # makes it pay for pairs it does not need).
+    config, nbrs, rc, _ = common.fitted_rollout_runner(config, params, state,
+                                                       start_nbrs, k)
     rm = jaxmd_runner(config, params, state, nbrs, k)
     rs = jaxmd_runner(config, params, state, nbrs, k,
                       compiler_options=compiling.COMPILER_OPTIONS)
-    (tc, td, ts), all_t, comp = common.side_by_side([rc, rm, rs], repeats)
+    r0 = jaxmd_runner(config, params, state, start_nbrs, k,
+                      compiler_options=compiling.COMPILER_OPTIONS)
+    (tc, td, ts, t0), all_t, comp = common.side_by_side([rc, rm, rs, r0], repeats)
     tm = min(td, ts)  # jax-md at the faster of its two compilations
     _, _, tot = rc()
     return dict(
@@ -139,6 +152,10 @@ def measure_case(dim, n, quick, repeats):
         jaxcoh_psps=n * k / tc,
         jaxmd_softsphere_psps=n * k / tm,
         ratio=tm / tc,
+        jaxmd_start_list_psps=n * k / t0,
+        ratio_vs_start_list=t0 / tc,
+        start_list_buffer=int(start_nbrs.idx.shape[1]),
+        start_list_cutoff=start_nbrs.cutoff,
         jaxmd_default_options_psps=n * k / td,
         jaxmd_jaxcoh_options_psps=n * k / ts,
         steps_per_call=k, repeats=repeats,

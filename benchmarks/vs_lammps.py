@@ -200,7 +200,7 @@ def jaxcoh_box_runner(n, dt, k):
     """(compiled k-step thunk, compile s) for the jaxcoh box of N particles at dt."""
     config, params, state = box_case(n, dt)
     nbrs = common.allocate(config, state)
-    _, run, first = common.fitted_rollout_runner(config, params, state, nbrs, k)
+    _, _, run, first = common.fitted_rollout_runner(config, params, state, nbrs, k)
     return run, first
 
 
