@@ -36,7 +36,10 @@ CONTACT_GAP = 0.01
 #: keeps a sweep's inputs per iteration, not every intermediate of both branches of
 #: its ``cond``, and the reverse pass recomputes only the sweeps that ran. Side by
 #: side (``gradient.py``'s 100-body gas, 300 steps, float64): the gradient's compile
-#: 26.7 -> 23.9 s, its run time unchanged (0.535 -> 0.531 s).
+#: 26.7 -> 23.9 s, its run time unchanged (0.535 -> 0.531 s). A bare checkpoint
+#: leaves the forward program as it is here (unlike the collision rounds, which need
+#: jaxcoh.tangents.remat_in_reverse): a sweep changes every value it returns, so there
+#: is no passed-through output for it to hide, and it closes over its pairs' data.
 _remat = jax.checkpoint
 
 
