@@ -142,10 +142,13 @@ def measure_case(dim, n, quick, repeats):
     rm = jaxmd_runner(config, params, state, nbrs, k)
     rs = jaxmd_runner(config, params, state, nbrs, k,
                       compiler_options=compiling.COMPILER_OPTIONS)
-    r0 = jaxmd_runner(config, params, state, start_nbrs, k,
-                      compiler_options=compiling.COMPILER_OPTIONS)
-    (tc, td, ts, t0), all_t, comp = common.side_by_side([rc, rm, rs, r0], repeats)
+    r0d = jaxmd_runner(config, params, state, start_nbrs, k)
+    r0s = jaxmd_runner(config, params, state, start_nbrs, k,
+                       compiler_options=compiling.COMPILER_OPTIONS)
+    (tc, td, ts, t0d, t0s), all_t, comp = common.side_by_side([rc, rm, rs, r0d, r0s],
+                                                              repeats)
     tm = min(td, ts)  # jax-md at the faster of its two compilations
+    t0 = min(t0d, t0s)  # on the start's list, likewise
     _, _, tot = rc()
     return dict(
         dim=dim, N=n,
