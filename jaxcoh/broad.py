@@ -49,13 +49,29 @@ def first_true(mask, size: int):
     ``jnp.nonzero(mask, size=size)`` does the same with a scatter over the whole
     mask; a running count and a binary search for each of the ``size`` slots is
     1.4-2x faster on XLA:CPU (a 32808-entry mask: 368 -> 177 us for 64 slots,
-    475 -> 297 us for 2388; benchmarks/README.md) and parallel on a GPU.
+    475 -> 297 us for 2388; benchmarks/README.md) and parallel on a GPU. The search
+    is a loop on the CPU (:data:`SEARCH_CPU`) and unrolled elsewhere
+    (:data:`SEARCH_OTHER`).
     """
     cs = jnp.cumsum(mask, dtype=jnp.int32)
     count = cs[-1] if mask.shape[0] else jnp.zeros((), jnp.int32)
-    sel = jnp.searchsorted(cs, jnp.arange(1, size + 1, dtype=jnp.int32), side="left",
-                           method="scan_unrolled")
+    queries = jnp.arange(1, size + 1, dtype=jnp.int32)
+
+    def search(method):
+        return lambda c, q: jnp.searchsorted(c, q, side="left", method=method)
+
+    sel = jax.lax.platform_dependent(cs, queries, cpu=search(SEARCH_CPU),
+                                     default=search(SEARCH_OTHER))
     return jnp.where(sel < mask.shape[0], sel, 0), count
+
+
+#: ``jnp.searchsorted``'s method in :func:`first_true` on XLA:CPU: the binary search
+#: as a loop. Unrolled, XLA:CPU fuses its chain of dependent gathers into kernels
+#: that cost more (the settled demo's step, 32808-entry list, side by side: 2388
+#: slots 5.46 -> 4.27 ms, 64 slots 2.29 -> 2.23 ms; benchmarks/README.md).
+SEARCH_CPU = "scan"
+#: ... on other backends: unrolled (a GPU pays for each loop iteration).
+SEARCH_OTHER = "scan_unrolled"
 
 
 def compact(mask, ii, jj, size: int) -> Pairs:

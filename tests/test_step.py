@@ -139,12 +139,15 @@ def test_all_pairs_list_holds_every_pair_wherever_the_bodies_go():
     assert nb.listed_pairs(lst1) == every and int(info.status) == 0
 
 
-def test_compaction_keeps_the_first_true_entries_in_order():
+@pytest.mark.parametrize("method", ["scan", "scan_unrolled"])
+def test_compaction_keeps_the_first_true_entries_in_order(method, monkeypatch):
     """broad.first_true against NumPy's flatnonzero: the first ``size`` True
     entries in order, padded with 0, and the full count (above ``size`` when the
-    buffer is short), for sparse, dense, empty and all-True masks."""
+    buffer is short), for sparse, dense, empty and all-True masks; with the CPU's
+    search and with the other backends' (run here on the CPU)."""
     from jaxcoh import broad
 
+    monkeypatch.setattr(broad, "SEARCH_CPU", method)
     rng = np.random.default_rng(3)
     f = jax.jit(broad.first_true, static_argnums=1)
     for m, p_true in ((1, 1.0), (7, 0.0), (500, 0.02), (500, 0.5), (4000, 0.999)):
