@@ -257,6 +257,27 @@ def test_one_regrowth_rule():
     assert g.relist and g.need_cutoff is None
 
 
+def test_regrown_list_has_the_cutoff_the_rule_asks_for():
+    """A short cutoff is rebuilt at the cutoff :func:`driver.regrowth` gives (its
+    margins are the rule's, not compounded by the list: 1.5 times more listed 2.25x
+    the pairs in 2-D), with the config's skin, and the rebuilt list holds every
+    pair within cutoff + skin (brute force)."""
+    from jaxcoh import driver
+    from jaxcoh import neighbors as nb
+
+    st = jc.init_state(CFG, P, SPREAD, R)
+    lst = jc.allocate(CFG, st)
+    g = driver.regrowth(CFG, Status.CUTOFF_TOO_SMALL, 0, 0, lst.cutoff, lambda: 0.1)
+    new = nb.grow(CFG, st, lst, g.need_cutoff)
+    assert new.cutoff == pytest.approx(0.15) and new.skin == pytest.approx(0.02)
+    listed = {frozenset((int(a), int(b))) for a, b in np.asarray(new.idx).T
+              if a < 8 and b < 8}
+    d = np.linalg.norm(SPREAD[:, None] - SPREAD[None], axis=-1)
+    want = {frozenset((i, j)) for i in range(8) for j in range(i + 1, 8)
+            if d[i, j] < new.cutoff + new.skin}
+    assert len(want) == 7 and want <= listed
+
+
 def test_ensemble_checkpoint_resume_is_bit_identical(tmp_path):
     """Checkpoints are the shared driver's: an ensemble interrupted after 2 of 4
     chunks and resumed from its file ends bit for bit as the uninterrupted run
