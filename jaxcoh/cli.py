@@ -115,11 +115,45 @@ def _one_line(err) -> str:
 
 
 def _precision(float32: bool):
-    """Import JAX and set its precision: called where a run starts, after every
-    input has been checked."""
+    """Import JAX, set its precision and its compilation cache (:func:`compile_cache`):
+    called where a run starts, after every input has been checked."""
     import jax
 
     jax.config.update("jax_enable_x64", not float32)
+    compile_cache()
+
+
+#: Where the command keeps compiled programs unless ``JAXCOH_CACHE_DIR`` says.
+CACHE_SUBDIR = ("jaxcoh", "xla")
+
+
+def compile_cache() -> str | None:
+    """Turn on JAX's persistent compilation cache for the command; returns its path.
+
+    Compiling a case's step is most of a short run (the demo: ~15 s of XLA compile
+    on a 2-core CPU, a 1000-step run after it 4-6 s), and it is the same program for
+    every run of a case with the same settings and sizes: a second ``jaxcoh demo``
+    or ``jaxcoh run`` of the case loads it from disk. The cache is
+    ``$JAXCOH_CACHE_DIR``, else ``$XDG_CACHE_HOME/jaxcoh/xla`` (default
+    ``~/.cache/jaxcoh/xla``); ``JAXCOH_CACHE_DIR=""`` turns it off. A cache the
+    caller configured already (``jax_compilation_cache_dir``) is left as it is. JAX
+    keys entries by program, options, JAX version and device, so a stale entry is
+    never loaded; programs that compile in under a second are not stored.
+    """
+    import jax
+
+    if jax.config.jax_compilation_cache_dir:
+        return jax.config.jax_compilation_cache_dir
+    path = os.environ.get("JAXCOH_CACHE_DIR")
+    if path is None:
+        base = os.environ.get("XDG_CACHE_HOME") or os.path.join(
+            os.path.expanduser("~"), ".cache")
+        path = os.path.join(base, *CACHE_SUBDIR)
+    if not path:
+        return None
+    jax.config.update("jax_compilation_cache_dir", path)
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    return path
 
 
 def _out_dir(value, flag: str = "--out"):

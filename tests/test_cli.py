@@ -1,7 +1,9 @@
 """The ``jaxcoh`` command: bad input -> one line on stderr, status 2, no traceback."""
 
+import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -272,6 +274,7 @@ def test_binary_case_file_and_broken_run(tmp_path, capsys):
 
 _NO_JAX = r"""
 import sys
+from pathlib import Path
 from jaxcoh import cli
 codes = []
 for argv in ARGVS:
@@ -340,6 +343,7 @@ def saved_run(tmp_path_factory):
 
 _LEAN = r"""
 import sys
+from pathlib import Path
 import numpy as np
 import jaxcoh as jc
 cfg = jc.Config(dim=2, box=(1e-3, 1e-3), dt=1e-4, capacity=4)
@@ -371,3 +375,44 @@ def test_a_run_imports_only_the_jax_md_modules_it_uses():
     assert out["LOADED"] == str(["jax_md.dataclasses", "jax_md.partition",
                                  "jax_md.space", "jax_md.util"])
     assert out["SAME"] == "True True True"
+
+
+_CACHE = r"""
+import json, os, sys
+import jax
+from jaxcoh import cli
+
+def case(env):
+    for k in ("JAXCOH_CACHE_DIR", "XDG_CACHE_HOME"):
+        os.environ.pop(k, None)
+    os.environ.update(env)
+    jax.config.update("jax_compilation_cache_dir", None)
+    got = cli.compile_cache()
+    return [got, jax.config.jax_compilation_cache_dir,
+            jax.config.jax_persistent_cache_min_compile_time_secs]
+
+out = dict(explicit=case({"JAXCOH_CACHE_DIR": "/tmp/a"}),
+           xdg=case({"XDG_CACHE_HOME": "/tmp/x"}),
+           off=case({"JAXCOH_CACHE_DIR": ""}),
+           home=case({}))
+os.environ["JAXCOH_CACHE_DIR"] = "/tmp/a"
+jax.config.update("jax_compilation_cache_dir", "/tmp/mine")
+out["kept"] = [cli.compile_cache(), jax.config.jax_compilation_cache_dir]
+print(json.dumps(out))
+"""
+
+
+def test_commands_keep_compiled_programs_in_a_cache():
+    """`jaxcoh run` / `demo` turn on JAX's persistent compilation cache: at
+    $JAXCOH_CACHE_DIR, else $XDG_CACHE_HOME/jaxcoh/xla, else ~/.cache/jaxcoh/xla;
+    JAXCOH_CACHE_DIR="" turns it off; a cache the caller set is kept."""
+    proc = subprocess.run([sys.executable, "-c", _CACHE], capture_output=True, text=True,
+                          timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert out["explicit"] == ["/tmp/a", "/tmp/a", 1.0]
+    assert out["xdg"][:2] == ["/tmp/x/jaxcoh/xla"] * 2
+    assert out["off"][:2] == [None, None]
+    home = str(Path.home() / ".cache" / "jaxcoh" / "xla")
+    assert out["home"][:2] == [home, home]
+    assert out["kept"] == ["/tmp/mine", "/tmp/mine"]
