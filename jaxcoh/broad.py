@@ -67,8 +67,9 @@ def first_true(mask, size: int):
 
 #: ``jnp.searchsorted``'s method in :func:`first_true` on XLA:CPU: the binary search
 #: as a loop. Unrolled, XLA:CPU fuses its chain of dependent gathers into kernels
-#: that cost more (the settled demo's step, 32808-entry list, side by side: 2388
-#: slots 5.46 -> 4.27 ms, 64 slots 2.29 -> 2.23 ms; benchmarks/README.md).
+#: that cost more (the settled demo's step, 32808-entry list, two compilations of
+#: each interleaved: 2388 slots 5.33, 5.30 -> 4.26, 4.31 ms; 64 slots unchanged
+#: within noise; benchmarks/README.md).
 SEARCH_CPU = "scan"
 #: ... on other backends: unrolled (a GPU pays for each loop iteration).
 SEARCH_OTHER = "scan_unrolled"

@@ -289,7 +289,7 @@ def grow_kwargs(config: Config, nbrs: Neighbors, need_cutoff: float | None = Non
     A short cutoff becomes ``need_cutoff`` itself: the regrowth rule
     (:func:`jaxcoh.driver.regrowth`) holds the margins already (1.5 times the
     required cutoff, at least twice the old one). A further 1.5 here listed
-    2.25-3x the pairs in 2-D and 3.4-5x in 3-D for nothing: after one regrowth of
+    2.25x the pairs in 2-D and 3.4x in 3-D for nothing: after one regrowth of
     ``benchmarks/throughput.py``'s cases, 2-D N = 1e4 366k -> 175k listed pairs,
     27.2 -> 23.0 ms a step; 3-D N = 1e3 110k -> 39k, 5.85 -> 4.03 ms.
     """

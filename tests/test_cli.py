@@ -274,7 +274,6 @@ def test_binary_case_file_and_broken_run(tmp_path, capsys):
 
 _NO_JAX = r"""
 import sys
-from pathlib import Path
 from jaxcoh import cli
 codes = []
 for argv in ARGVS:
@@ -343,7 +342,6 @@ def saved_run(tmp_path_factory):
 
 _LEAN = r"""
 import sys
-from pathlib import Path
 import numpy as np
 import jaxcoh as jc
 cfg = jc.Config(dim=2, box=(1e-3, 1e-3), dt=1e-4, capacity=4)
