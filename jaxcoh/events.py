@@ -181,7 +181,9 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
     rows = path.rows(b)
     t_wall, which = toi.wall_toi(b.x, rows["u"], rows["alpha"], b.radius, b.tp, b.alive,
                                  b.v_rest, box, dt)
-    if with_pairs:
+
+    def pairs_round(args):
+        b, tally = args
         pi, pj = cand.i, cand.j
         ri, rj = take(rows, pi), take(rows, pj)
         t0, d0, d1, d2 = toi.relative_path(ri, rj)
@@ -204,10 +206,19 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
                                acc_pair, owner, t_abs, near[0], tally)
 
         b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
-    else:
-        pmin = jnp.full((n,), INF, b.x.dtype)
-        owner = jnp.full((n,), -1, jnp.int32)
-        n_pair = jnp.zeros((), jnp.int32)
+        return b, tally, pmin, owner, n_pair
+
+    def walls_only(args):
+        b, tally = args
+        return (b, tally, jnp.full((n,), INF, b.x.dtype), jnp.full((n,), -1, jnp.int32),
+                jnp.zeros((), jnp.int32))
+
+    if isinstance(with_pairs, bool):
+        b, tally, pmin, owner, n_pair = (pairs_round if with_pairs else walls_only)(
+            (b, tally))
+    else:  # traced: one loop body serves both kinds of round (run_rounds)
+        b, tally, pmin, owner, n_pair = jax.lax.cond(with_pairs, pairs_round,
+                                                     walls_only, (b, tally))
     acc_wall = schedule.accept_walls(t_wall, pmin, owner)
     n_wall = _count(acc_wall)
 
@@ -223,46 +234,51 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
 def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near,
                tally: Tally):
     """``config.n_rounds`` pair-and-wall rounds, then ``config.wall_rounds`` wall-only
-    rounds; once a round accepts nothing, the remaining rounds of its kind are skipped
-    (a ``lax.cond``: under ``vmap`` both branches run, which is still correct). The
-    very last round makes slow wall impacts plastic (:func:`apply_walls`)."""
-
-    def rounds(count, with_pairs, final, b, tally):
-        if count == 1:  # one round: nothing to skip, so no loop and no conditional
-            b, tally, _ = collision_round(config, law, wall_law, params, path, b, cand,
-                                          ub, t_abs, near, tally, with_pairs, final)
-            return b, tally
-
-        # Each round is rematerialised in the reverse pass (tangents.remat_in_reverse;
-        # a program that is not differentiated is the round's own): the loop then
-        # keeps a round's inputs per iteration, not every intermediate of its time of
-        # impact, schedule and response (for a ``cond``, the union of both branches',
-        # zeros where the round was skipped). Side by side (gradient.py's 100-body
-        # gas, 300 steps, float64): gradient 0.549 -> 0.277 s, its compile
-        # 24.7 -> 19.7 s, the forward unchanged (0.048 s).
-        @tangents.remat_in_reverse
-        def one_round(b, tally, params, cand, ub, t_abs, near, last):
-            b, tally, events = collision_round(config, law, wall_law, params, path, b,
-                                               cand, ub, t_abs, near, tally, with_pairs,
-                                               last)
-            return b, tally, events == 0
-
-        def body(i, carry):
-            b, tally, done = carry
-
-            def go(args):
-                return one_round(*args, params, cand, ub, t_abs, near,
-                                 final & (i == count - 1))
-
-            return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
-
-        # Event times and the tallies depend on what the paths do (jaxcoh.tangents).
-        tp, tally = tangents.instantiate((b.tp, tally), (b.x, b.v))
-        b, tally, _ = jax.lax.fori_loop(0, count, body, (b.replace(tp=tp), tally,
-                                                         jnp.asarray(False)))
+    rounds, in one loop whose body is compiled once (the kind of round is a
+    conditional on the round's index). Once a round accepts nothing, the remaining
+    rounds are skipped (a ``lax.cond``: under ``vmap`` both branches run, which is
+    still correct): a quiet round had no event left to accept, pair or wall (the
+    schedule always accepts the earliest), so no later round, of either kind, would
+    find one. The very last round makes slow wall impacts plastic
+    (:func:`apply_walls`)."""
+    n_pair_rounds, count = config.n_rounds, config.n_rounds + config.wall_rounds
+    if count == 1:  # one round: nothing to skip, so no loop and no conditional
+        b, tally, _ = collision_round(config, law, wall_law, params, path, b, cand, ub,
+                                      t_abs, near, tally, True, True)
         return b, tally
 
-    b, tally = rounds(config.n_rounds, True, not config.wall_rounds, b, tally)
-    if config.wall_rounds:
-        b, tally = rounds(config.wall_rounds, False, True, b, tally)
+    # Each round is rematerialised in the reverse pass (tangents.remat_in_reverse;
+    # a program that is not differentiated is the round's own): the loop then
+    # keeps a round's inputs per iteration, not every intermediate of its time of
+    # impact, schedule and response (for a ``cond``, the union of both branches',
+    # zeros where the round was skipped). Side by side (gradient.py's 100-body
+    # gas, 300 steps, float64): gradient 0.549 -> 0.277 s, its compile
+    # 24.7 -> 19.7 s, the forward unchanged (0.048 s).
+    # Both kinds of round in one body, compiled once forwards and backwards (the
+    # kind is a conditional on the round's index): side by side (compile.py, two
+    # runs each) the default step's compile 3.0 -> 2.6 s, its gradient's through a
+    # rollout 14.7-16.7 -> 13.2-13.7 s; the step's results are bit-identical (the
+    # demo, 300 steps, float64) and its cost unchanged (throughput.py, 2-D).
+    static = None if config.wall_rounds else True  # None: both kinds (n_rounds >= 1)
+
+    @tangents.remat_in_reverse
+    def one_round(b, tally, params, cand, ub, t_abs, near, pairs, last):
+        b, tally, events = collision_round(config, law, wall_law, params, path, b,
+                                           cand, ub, t_abs, near, tally,
+                                           pairs if static is None else static, last)
+        return b, tally, events == 0
+
+    def body(i, carry):
+        b, tally, done = carry
+
+        def go(args):
+            return one_round(*args, params, cand, ub, t_abs, near, i < n_pair_rounds,
+                             i == count - 1)
+
+        return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
+
+    # Event times and the tallies depend on what the paths do (jaxcoh.tangents).
+    tp, tally = tangents.instantiate((b.tp, tally), (b.x, b.v))
+    b, tally, _ = jax.lax.fori_loop(0, count, body, (b.replace(tp=tp), tally,
+                                                     jnp.asarray(False)))
     return b, tally

@@ -148,15 +148,19 @@ def test_bounce_apexes_at_the_papers_large_dt():
     assert int(res.totals.status) == 0
 
 
-def test_bounces_inside_one_large_step_follow_the_closed_form():
+@pytest.mark.parametrize("n_rounds, wall_rounds", [(4, 10), (1, 6), (7, 0)])
+def test_bounces_inside_one_large_step_follow_the_closed_form(n_rounds, wall_rounds):
     """A ball leaving the floor at v0 = 0.5 m/s with dt = 0.5 s bounces six times
     inside the step (impact k at (2 v0 / g)(1 - e^k)/(1 - e)); the step end lies on
     the seventh flight, y = r + e^6 v0 s - g s^2 / 2. It touches the floor at the step
     start but leaves it, so none of its returns is a resting contact (each is slower
     than 2 g dt = 9.8 m/s), and each return is found although the flight starts at
-    the wall (docs/physics.md 7.5, 9)."""
+    the wall (docs/physics.md 7.5, 9). One impact a round, and a round must be left
+    after the sixth (the last round's impact is plastic, see below): seven rounds
+    however they are split between pair-and-wall and wall-only rounds (one loop
+    serves both kinds, jaxcoh.events.run_rounds)."""
     e, r, v0, dt = 0.9, 0.01, 0.5, 0.5
-    cfg = ballistic_config(dt=dt, n_rounds=4, wall_rounds=10)
+    cfg = ballistic_config(dt=dt, n_rounds=n_rounds, wall_rounds=wall_rounds)
     p = no_fluid(restitution=e)
     st = jc.init_state(cfg, p, [[1.0, r]], r, velocity=[[0.0, v0]])
     s, _, info = jax.jit(jc.make_step(cfg))(p, st, jc.allocate(cfg, st))
@@ -171,6 +175,24 @@ def test_bounces_inside_one_large_step_follow_the_closed_form():
                                                     abs=1e-12)
     assert float(s.velocity[0, 1]) == pytest.approx(v_last - G * sft, abs=1e-12)
     assert int(info.wall_collisions) == n_hits and int(info.wall_resting) == 0
+
+
+@pytest.mark.parametrize("n_rounds, wall_rounds", [(1, 4), (5, 0), (3, 2), (1, 5),
+                                                   (6, 0)])
+def test_the_last_round_ends_a_bounce_series_at_rest(n_rounds, wall_rounds):
+    """The ball above with k = 5 or 6 rounds for its six impacts: the k-th round is
+    the step's last, so its impact (at e^k v0 <= 0.30 m/s, far below the resting
+    scale) is made plastic (jaxcoh.events.apply_walls): k impacts, and the ball ends
+    the step resting on the floor, y = r, v = 0, not through it."""
+    e, r, v0, dt = 0.9, 0.01, 0.5, 0.5
+    cfg = ballistic_config(dt=dt, n_rounds=n_rounds, wall_rounds=wall_rounds)
+    p = no_fluid(restitution=e)
+    st = jc.init_state(cfg, p, [[1.0, r]], r, velocity=[[0.0, v0]])
+    s, _, info = jax.jit(jc.make_step(cfg))(p, st, jc.allocate(cfg, st))
+    assert int(info.wall_collisions) == n_rounds + wall_rounds
+    assert float(s.position[0, 1]) == pytest.approx(r, abs=1e-12)
+    assert float(s.velocity[0, 1]) == pytest.approx(0.0, abs=1e-12)
+    assert int(info.status) == 0
 
 
 def test_wall_gap_roots_against_the_quadratic():
