@@ -150,10 +150,17 @@ def size_distribution(run, path) -> Path:
 
 
 def animation(run, path, max_frames: int = 60, fps: int = 12, dpi: int = 60) -> Path:
-    """A GIF of the run (matplotlib's PillowWriter): discs coloured by the number of
-    primary particles of each body."""
-    from matplotlib.animation import FuncAnimation, PillowWriter
+    """A GIF of the run: discs coloured by the number of primary particles of each body.
+
+    The axes, ticks and labels are drawn once; each frame restores that background
+    and draws only its discs, the frame and its title (a full redraw per frame, as
+    ``FuncAnimation.save`` does, spent ~0.2 s a frame on tick labels: 10.5 of the
+    demo's 24 s). Frames are written by Pillow, as ``PillowWriter`` does.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import Normalize
+    from matplotlib.figure import Figure
+    from PIL import Image
 
     d = _data(run)
     f = d.frames
@@ -163,25 +170,31 @@ def animation(run, path, max_frames: int = 60, fps: int = 12, dpi: int = 60) -> 
     ks = np.unique(np.linspace(0, n - 1, min(n, max_frames)).round().astype(int))
     top = max(2, int(f["n_primary"].max()))
     norm = Normalize(1, top)
-    fig, ax = plt.subplots(figsize=(4.5, 4.5))
+    fig = Figure(figsize=(4.5, 4.5), dpi=dpi)
+    canvas = FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
     _box_axes(ax, box, s, unit)
-    state = {"coll": None}
-    title = ax.set_title("")
-
-    def draw(k):
-        if state["coll"] is not None:
-            state["coll"].remove()
+    title = ax.set_title(" ")
+    title.set_animated(True)
+    for spine in ax.spines.values():
+        spine.set_animated(True)
+    canvas.draw()
+    background = canvas.copy_from_bbox(fig.bbox)
+    frames = []
+    for k in ks:
         p = io.frame_particles(f, k)
-        state["coll"] = _circles(ax, p["position"], p["radius"], p["n_primary"], s,
-                                 norm=norm)
+        canvas.restore_region(background)
+        coll = _circles(ax, p["position"], p["radius"], p["n_primary"], s, norm=norm)
+        coll.set_animated(True)
         title.set_text(f"t = {p['time']:.3g} s, {len(p['radius'])} bodies")
-        return (state["coll"], title)
-
-    anim = FuncAnimation(fig, draw, frames=ks, blit=False)
+        for artist in (coll, *ax.spines.values(), title):
+            ax.draw_artist(artist)
+        frames.append(Image.fromarray(np.array(canvas.buffer_rgba())))
+        coll.remove()
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    anim.save(path, writer=PillowWriter(fps=fps), dpi=dpi)
-    plt.close(fig)
+    frames[0].save(path, save_all=True, append_images=frames[1:],
+                   duration=int(1000 / fps), loop=0)
     return path
 
 

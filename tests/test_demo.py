@@ -35,6 +35,21 @@ def test_demo_writes_figures_gif_data_summary(demo):
         assert (demo / name).stat().st_size > 0
 
 
+def test_gif_frames_follow_the_records_over_one_background(demo):
+    from PIL import Image, ImageSequence
+
+    n = len(io.load_run(demo).frames["time"])
+    with Image.open(demo / "animation.gif") as im:
+        frames = [np.asarray(f.convert("L"), float) for f in ImageSequence.Iterator(im)]
+    assert len(frames) == min(n, 60)
+    assert not np.array_equal(frames[0], frames[-1])  # the discs move
+    # the axes are drawn once, as background: the x label and ticks under the axes
+    # are in every frame, unchanged (dark pixels; each frame has its own palette)
+    below = [f[-int(0.08 * f.shape[0]):] < 128 for f in frames]
+    assert below[0].sum() > 20
+    assert all(np.array_equal(b, below[0]) for b in below)
+
+
 def test_summary_counts_match_the_data(demo):
     s = json.loads((demo / "summary.json").read_text())
     data = io.load_run(demo)
