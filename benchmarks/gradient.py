@@ -7,7 +7,10 @@ For each case: ``forward_s`` (one jitted rollout, compiled beforehand), ``grad_s
 (value and gradient of a scalar loss of the final state with respect to e, A and the
 initial velocities, ``rollout(checkpoint=True)``), ``ratio = grad_s / forward_s`` and the
 peak temporary memory XLA plans for the gradient with and without per-step
-``jax.checkpoint`` (``compiled.memory_analysis().temp_size_in_bytes``, MiB). Memory is
+``jax.checkpoint`` (``compiled.memory_analysis().temp_size_in_bytes``, MiB). The
+forward and the gradient are timed interleaved, ``--repeats`` calls each (medians;
+``ratio_min`` / ``ratio_max``: the extremes of the call-by-call ratios, this shared
+box's noise). Memory is
 read from the compiled executable at the nominal step count; with ``--time-steps K``
 the timings run K steps instead and are scaled by
 ``steps / K`` (the scan cost is linear in steps), so a quick run stays short on a CPU.
@@ -59,7 +62,7 @@ def _mb(compiled) -> float:
         return float("nan")
 
 
-def case(n: int, steps: int, time_steps: int | None = None) -> dict:
+def case(n: int, steps: int, time_steps: int | None = None, repeats: int = 5) -> dict:
     config, params, state = system(n)
     nbrs = jc.allocate(config, state)
     step = jc.make_step(config)
@@ -85,11 +88,14 @@ def case(n: int, steps: int, time_steps: int | None = None) -> dict:
     else:
         grd = compiling.jit(jax.value_and_grad(lambda t, v: loss(t, v, k, True),
                                          argnums=(0, 1)))
-    t_f = common.median_time(lambda: jax.block_until_ready(fwd(theta, v0)), 1)
-    t_g = common.median_time(lambda: jax.block_until_ready(grd(theta, v0)), 1)
+    (t_f, t_g), (all_f, all_g), _ = common.side_by_side(
+        [lambda: jax.block_until_ready(fwd(theta, v0)),
+         lambda: jax.block_until_ready(grd(theta, v0))], repeats)
+    pairs = sorted(g / f for f, g in zip(all_f, all_g, strict=True))
     scale = steps / k
-    return dict(N=n, steps=steps, timed_steps=k, forward_s=t_f * scale,
-                grad_s=t_g * scale, ratio=t_g / t_f, peak_mb_checkpointed=mem[True],
+    return dict(N=n, steps=steps, timed_steps=k, repeats=repeats, forward_s=t_f * scale,
+                grad_s=t_g * scale, ratio=t_g / t_f,
+                ratio_min=pairs[0], ratio_max=pairs[-1], peak_mb_checkpointed=mem[True],
                 peak_mb_plain=mem[False],
                 memory_ratio=mem[False] / mem[True] if mem[True] else float("nan"),
                 device=str(jax.devices()[0].platform))
@@ -99,6 +105,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--quick", action="store_true", help="N = 32, 100; steps 100, 1000")
+    ap.add_argument("--repeats", type=int, default=5,
+                    help="interleaved forward / gradient calls timed (medians)")
     ap.add_argument("--time-steps", type=int, default=None,
                     help="steps actually timed (scaled to the nominal count)")
     args = ap.parse_args(argv)
@@ -109,7 +117,7 @@ def main(argv=None) -> int:
     cases = []
     for n in sizes:
         for steps in step_counts:
-            c = case(n, steps, min(ts, steps) if ts else None)
+            c = case(n, steps, min(ts, steps) if ts else None, args.repeats)
             cases.append(c)
             if not args.json:
                 print(c, file=sys.stderr)
