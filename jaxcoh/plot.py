@@ -154,8 +154,9 @@ def animation(run, path, max_frames: int = 60, fps: int = 12, dpi: int = 60) -> 
 
     The axes, ticks and labels are drawn once; each frame restores that background
     and draws only its discs, the frame and its title (a full redraw per frame, as
-    ``FuncAnimation.save`` does, spent ~0.2 s a frame on tick labels: 10.5 of the
-    demo's 24 s). Frames are written by Pillow, as ``PillowWriter`` does.
+    ``FuncAnimation.save`` does, spent ~0.14 s a frame, mostly on tick labels: the
+    demo's 51 frames 7.1 s, now 0.7-0.8 s). Frames are written by Pillow, as
+    ``PillowWriter`` does.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.colors import Normalize

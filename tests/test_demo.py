@@ -42,7 +42,9 @@ def test_gif_frames_follow_the_records_over_one_background(demo):
     with Image.open(demo / "animation.gif") as im:
         frames = [np.asarray(f.convert("L"), float) for f in ImageSequence.Iterator(im)]
     assert len(frames) == min(n, 60)
-    assert not np.array_equal(frames[0], frames[-1])  # the discs move
+    h = frames[0].shape[0]
+    inside = slice(int(0.15 * h), int(0.85 * h))  # below the title, above the x axis
+    assert not np.array_equal(frames[0][inside] < 128, frames[-1][inside] < 128)
     # the axes are drawn once, as background: the x label and ticks under the axes
     # are in every frame, unchanged (dark pixels; each frame has its own palette)
     below = [f[-int(0.08 * f.shape[0]):] < 128 for f in frames]
