@@ -9,7 +9,13 @@ with); ``--xla-default`` measures plain ``jax.jit`` (XLA's defaults) instead.
 * ``step``: ``jax.jit(jc.make_step(config))`` for the default ``Config`` (2-D, 64
   slots, gravity, air, cohesion and merges on, float32 unless ``--x64``);
 * ``grad_rollout``: ``jax.grad`` of the final height sum through
-  ``simulate.rollout`` of 100 steps (checkpointed), with respect to the restitution.
+  ``simulate.rollout`` of 100 steps (checkpointed), with respect to the restitution;
+* ``vmap_rollout``: ``jax.vmap`` of that rollout (forward) over 4 start states (as
+  ensembles and the rebound fits batch theirs).
+
+Each case also reports ``trace_s``, the part of it spent tracing (``jit(f).trace``),
+the part no compilation cache saves. ``--roots A,B`` measures other checkouts too
+(the same script on each one's ``jaxcoh``), the processes interleaved.
 
 Usage::
 
@@ -54,23 +60,35 @@ step = jc.make_step(cfg)
 what = {what!r}
 t0 = time.perf_counter()
 if what == "step":
-    jit(step).lower(p, st, nbrs).compile()
-else:
+    traced = jit(step).trace(p, st, nbrs)
+elif what == "grad_rollout":
     def loss(e):
         s, _, _, _ = simulate.rollout(step, p.replace(restitution=e), st, nbrs, 100)
         return jnp.sum(s.position[:, 1])
-    jit(jax.grad(loss)).lower(p.restitution).compile()
-print(json.dumps(dict(what=what, compile_s=time.perf_counter() - t0)))
+    traced = jit(jax.grad(loss)).trace(p.restitution)
+else:
+    sts = jax.tree.map(lambda *a: jnp.stack(a), *[
+        st.replace(velocity=jnp.asarray(rng.normal(0, 0.05, (n, 2)), st.velocity.dtype))
+        for _ in range(4)])
+    traced = jit(jax.vmap(lambda s: simulate.rollout(step, p, s, nbrs, 100)[0].position)
+                 ).trace(sts)
+t1 = time.perf_counter()
+traced.lower().compile()
+print(json.dumps(dict(what=what, compile_s=time.perf_counter() - t0, trace_s=t1 - t0)))
 """
 
 
-def measure(what: str, x64: bool, xla_default: bool = False) -> float:
-    code = CHILD.format(root=ROOT, x64=x64, what=what, xla_default=xla_default)
+CASES = ("step", "grad_rollout", "vmap_rollout")
+
+
+def measure(what: str, x64: bool, xla_default: bool = False, root: str = ROOT) -> dict:
+    """One fresh process: ``{"compile_s", "trace_s"}`` of case ``what``."""
+    code = CHILD.format(root=root, x64=x64, what=what, xla_default=xla_default)
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=env, check=True)
-    return json.loads(out.stdout.strip().splitlines()[-1])["compile_s"]
+    return json.loads(out.stdout.strip().splitlines()[-1])
 
 
 def main(argv=None):
@@ -80,15 +98,27 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--xla-default", action="store_true",
                     help="plain jax.jit (XLA's default options), not jaxcoh.compiling")
+    ap.add_argument("--cases", default=",".join(CASES), help="comma-separated cases")
+    ap.add_argument("--roots", default=ROOT,
+                    help="comma-separated checkouts to measure, interleaved")
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
+    roots = [os.path.abspath(r) for r in args.roots.split(",") if r]
     cases = []
-    for what in ("step", "grad_rollout"):
-        times = [measure(what, args.x64, args.xla_default)
-                 for _ in range(args.repeats)]
-        cases.append(dict(what=what, compile_s=statistics.median(times), times=times))
-        if not args.json:
-            print(f"{what}: {cases[-1]['compile_s']:.2f} s (median of {args.repeats})")
+    for what in args.cases.split(","):
+        runs = {r: [] for r in roots}
+        for _ in range(args.repeats):
+            for r in roots:
+                runs[r].append(measure(what, args.x64, args.xla_default, r))
+        for r in roots:
+            times = [m["compile_s"] for m in runs[r]]
+            traces = [m["trace_s"] for m in runs[r]]
+            cases.append(dict(what=what, root=r, compile_s=statistics.median(times),
+                              trace_s=statistics.median(traces), times=times,
+                              trace_times=traces))
+            if not args.json:
+                print(f"{what} ({r}): {cases[-1]['compile_s']:.2f} s, of which trace "
+                      f"{cases[-1]['trace_s']:.2f} s (medians of {args.repeats})")
     out = dict(cases=cases, float=("float64" if args.x64 else "float32"),
                options="xla default" if args.xla_default else "jaxcoh.compiling",
                loadavg=list(os.getloadavg()), wall_s=time.perf_counter() - t0)

@@ -277,8 +277,11 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
 
         return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
 
-    # Event times and the tallies depend on what the paths do (jaxcoh.tangents).
+    # Event times and the tallies depend on what the paths do, and every carry is
+    # batched where the bodies or parameters are (jaxcoh.tangents: one trace, one
+    # batching of the round).
     tp, tally = tangents.instantiate((b.tp, tally), (b.x, b.v))
-    b, tally, _ = jax.lax.fori_loop(0, count, body, (b.replace(tp=tp), tally,
-                                                     jnp.asarray(False)))
+    carry = tangents.batch_like((b.replace(tp=tp), tally, jnp.asarray(False)),
+                                (b.x, b.v, params))
+    b, tally, _ = jax.lax.fori_loop(0, count, body, carry)
     return b, tally

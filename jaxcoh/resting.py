@@ -179,7 +179,8 @@ def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
 
     # The sums start at zero but follow q (jaxcoh.tangents: one trace of the sweep).
     sums = tangents.instantiate((jnp.zeros_like(q), jnp.zeros_like(mi)), q)
-    carry = (q, *sums, jnp.any(lo | hi, axis=-1), jnp.asarray(True))
+    carry = tangents.batch_like((q, *sums, jnp.any(lo | hi, axis=-1), jnp.asarray(True)),
+                                (q, n, mi))
     q, wall_dq, pair_fn, _, _ = jax.lax.fori_loop(0, sweeps, body, carry)
     q, dq = walls(q)
     return q, wall_dq + dq, pair_fn
@@ -365,7 +366,8 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
         return jax.lax.cond(carry[1], _remat(sweep), lambda c: c, carry)
 
     def solve(x):
-        return jax.lax.fori_loop(0, sweeps, body, (x, jnp.asarray(True)))[0]
+        carry = tangents.batch_like((x, jnp.asarray(True)), (x, radius))
+        return jax.lax.fori_loop(0, sweeps, body, carry)[0]
 
     x = jax.lax.cond(n_over > 0, solve, lambda x: x, x)
     # Walls are immovable: every centre ends at least r from every wall, exactly.

@@ -99,7 +99,9 @@ def rollout(
     moving = tangents.instantiate((state.position, state.velocity, state.spin, total0),
                                   params)
     state = state.replace(position=moving[0], velocity=moving[1], spin=moving[2])
-    total0 = moving[3]
+    # ... and every carry is batched where the state or the parameters are (one
+    # batching of the step under vmap).
+    state, nbrs, total0 = tangents.batch_like((state, nbrs, moving[3]), (params, state))
 
     if not record_every:
         (state, nbrs, total), _ = jax.lax.scan(one_fn, (state, nbrs, total0), None,

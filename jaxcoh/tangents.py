@@ -1,4 +1,4 @@
-"""Loop carries with tangents from the first trace (trace time of gradients).
+"""Loop carries with tangents, and batched, from the first trace (trace time).
 
 ``lax.scan`` and ``lax.fori_loop`` find which of their carries have tangents by a
 fixpoint: JAX traces (and linearises) the loop body, and again each time another
@@ -9,6 +9,10 @@ gives a loop's carries tangents before it starts, so the first trace is the
 fixpoint. Values are unchanged and nothing is added to the compiled program: each
 value and each tangent is the input's (zero where it has none) plus a select with a
 constant predicate, which XLA folds away.
+
+:func:`batch_like` does the same for ``vmap``: a loop's batching rule traces (and
+batches) its body again each time another carry turns out to be batched, and nested
+loops multiply those passes.
 
 :func:`remat_in_reverse` is ``jax.checkpoint`` for a loop body whose forward program
 must stay the body's own (a bare checkpoint hides passed-through outputs from JAX's
@@ -67,6 +71,34 @@ def instantiate(tree, anchor):
     for i, x in zip(real, out, strict=True):
         leaves[i] = x
     return jax.tree_util.tree_unflatten(treedef, leaves)
+
+
+def batch_like(tree, anchor):
+    """``tree`` unchanged; under ``vmap``, every leaf is batched whenever a leaf of
+    ``anchor`` is, so that a loop over them batches its body once.
+
+    A loop's batching rule finds which carries are batched by a fixpoint: it batches
+    the body, and again each time another carry turns out to be batched (a counter
+    or an accumulator that starts unbatched); a loop inside that body repeats its
+    own passes on every one of them. Each leaf here gains a zero that depends on
+    the anchor's values (:func:`_zero`; the anchor behind a ``stop_gradient``, so
+    nothing is differentiated and no tangent is added):
+    the values, their tangents and the program outside ``vmap`` are unchanged, and
+    XLA folds the zero away. Under ``vmap`` a leaf that would have stayed unbatched
+    is batched: cheap for the loop carries this serves (scalars and per-body
+    arrays that the body batches anyway).
+    """
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    # The anchor's primal values only: nothing here is differentiated.
+    anchors = [jax.lax.stop_gradient(a) if _is_real(a) else jnp.asarray(a, jnp.float32)
+               for a in jax.tree_util.tree_leaves(anchor)]
+    if not leaves or not anchors:
+        return tree
+    z = _zero(anchors)
+    # lax's own operations (jnp's would be jitted calls, each linearised apart).
+    out = [jax.lax.bitwise_or(x, z.astype(bool)) if jnp.result_type(x) == jnp.bool_
+           else jax.lax.add(x, z.astype(jnp.result_type(x))) for x in leaves]
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def remat_in_reverse(f):

@@ -184,3 +184,100 @@ def test_remat_in_reverse_forwards_and_prunes_as_the_function_does():
     assert cond_outputs(f) == (1, [])
     assert cond_outputs(tangents.remat_in_reverse(f)) == (1, [2])
     assert cond_outputs(jax.checkpoint(f)) == (2, [3])
+
+
+# ------------------------------------------------------------------- batch_like
+def _count_batchings(monkeypatch, fn, *args):
+    """Batchings of loop bodies while tracing ``vmap(fn)`` (a loop's batching rule
+    batches its body once per pass of its fixpoint)."""
+    from jax._src.interpreters import batching
+
+    calls = []
+    orig = batching.batch_jaxpr
+
+    def counted(*a, **k):
+        calls.append(1)
+        return orig(*a, **k)
+
+    monkeypatch.setattr(batching, "batch_jaxpr", counted)
+    out = jax.make_jaxpr(jax.vmap(fn))(*args)
+    monkeypatch.setattr(batching, "batch_jaxpr", orig)
+    return len(calls), out
+
+
+def _running_sum(e, batch):
+    """a_k = e^k over 4 steps, its running sum and a step counter (both start
+    unbatched under vmap over e)."""
+    carry = (e * jnp.ones(3), jnp.zeros(3), jnp.zeros((), jnp.int32))
+    if batch:
+        carry = tangents.batch_like(carry, e)
+
+    def body(c, _):
+        a, s, k = c
+        return (a * e, s + a, k + 1), None
+
+    (_, s, k), _ = jax.lax.scan(body, carry, None, length=4)
+    return s, k
+
+
+def test_batch_like_batches_every_leaf_and_changes_no_value():
+    tree = dict(x=jnp.arange(3.0), n=jnp.arange(3), b=jnp.asarray(True),
+                key=jnp.asarray([7, 9], jnp.uint32))
+    e = jnp.linspace(0.5, 1.0, 4)
+    # Outside vmap, and for each member under it, the values are the tree's.
+    out = jax.jit(tangents.batch_like)(tree, e[0])
+    members = jax.vmap(lambda a: tangents.batch_like(tree, a))(e)
+    for k, v in tree.items():
+        assert out[k].dtype == v.dtype, k
+        np.testing.assert_array_equal(out[k], v)
+        np.testing.assert_array_equal(members[k], np.broadcast_to(v, (4,) + v.shape))
+    # Under vmap every leaf is batched with the anchor (out_axes=None refuses a
+    # batched output; the unchanged tree is not batched).
+    jax.vmap(lambda a: tree, out_axes=None)(e)
+    with pytest.raises(ValueError):
+        jax.vmap(lambda a: tangents.batch_like(tree["n"], a), out_axes=None)(e)
+    # No tangent is added: the anchor's tangent does not reach the leaves.
+    _, t = jax.jvp(lambda a: tangents.batch_like(jnp.arange(3.0), a), (1.0,), (1.0,))
+    np.testing.assert_array_equal(t, np.zeros(3))
+
+
+def test_the_scan_is_batched_once(monkeypatch):
+    e = jnp.asarray([0.5, 0.9])
+    without, _ = _count_batchings(monkeypatch, lambda x: _running_sum(x, False), e)
+    with_, _ = _count_batchings(monkeypatch, lambda x: _running_sum(x, True), e)
+    # Without: the sum turns out batched after the first pass, so the body is
+    # batched again (the counter stays unbatched: that is the fixpoint).
+    assert (with_, without) == (1, 2), (with_, without)
+    for x in (0.5, 0.9):
+        s, k = _running_sum(jnp.asarray(x), True)
+        np.testing.assert_allclose(s, np.full(3, x + x**2 + x**3 + x**4), rtol=1e-12)
+        assert int(k) == 4
+
+
+def test_a_vmapped_rollout_batches_fewer_bodies_and_gives_the_same_bits(monkeypatch):
+    """vmap over start states of a rollout (as the rebound fits run): the step's
+    loops (rollout, rounds, sweeps) are batched once each instead of once per
+    carry found batched, and every value is the same bit for bit."""
+    config = ballistic_config(dim=2, box=(1.0, 1.0), dt=1e-3)
+    params = no_fluid(2, restitution=0.8)
+    one = [jc.init_state(config, params, np.array([[0.5, y]]), np.array([0.01]),
+                         velocity=np.array([[0.0, -1.0]])) for y in (0.0105, 0.0205, 0.3)]
+    states = jax.tree.map(lambda *a: jnp.stack(a), *one)
+    first = jax.tree.map(lambda a: a[0], states)
+    nbrs = jc.allocate(config, first)
+    step = jc.make_step(config)
+
+    def end(s):
+        s, _, tot, _ = simulate.rollout(step, params, s, nbrs, 12)
+        return s.position, s.velocity, tot.wall_collisions
+
+    with_, _ = _count_batchings(monkeypatch, end, states)
+    got = jax.jit(jax.vmap(end))(states)
+    monkeypatch.setattr(tangents, "batch_like", lambda tree, anchor: tree)
+    without, _ = _count_batchings(monkeypatch, end, states)
+    ref = jax.jit(jax.vmap(end))(states)
+    assert with_ < without, (with_, without)
+    for a, b in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(a, b)
+    # The first two spheres bounce (gaps 0.5 mm and 10.5 mm at 1 m/s), the third not.
+    np.testing.assert_array_equal(got[2], [1, 1, 0])

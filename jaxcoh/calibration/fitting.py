@@ -33,6 +33,7 @@ import numpy as np
 import optax
 import optimistix as optx
 
+from jaxcoh import tangents
 from jaxcoh.calibration.problems import ERROR_BITS, FAST_COMPILE, check_status
 from jaxcoh.calibration.transforms import Parametrization
 from jaxcoh.errors import ConfigError
@@ -324,6 +325,10 @@ def _lm_loop(fn, z, args, max_steps, rtol, atol, with_jacobian=True):
     done0, res0 = terminate(z, state)
     c0 = (z, jnp.zeros((), jnp.int32), dyn0, hist0, jnp.zeros((), jnp.int32), done0,
           res0)
+    # Under vmap (several starts) every carry batched from the start: the loop's
+    # body (the solver and the model's tangents) is batched once, not once per
+    # carry found batched (jaxcoh.tangents.batch_like).
+    c0 = tangents.batch_like(c0, z)
 
     def cond(c):
         _, k, _, _, _, done, result = c
@@ -461,6 +466,7 @@ def _optax(problem, par, method, max_steps, learning_rate, tol, gtol, rtol, poli
         c0 = (jnp.zeros((), jnp.int32), z, state, jnp.asarray(jnp.inf, z.dtype),
               jnp.zeros((), bool), jnp.zeros((), bool), hist, jnp.zeros((), jnp.int32),
               r0, jac0)
+        c0 = tangents.batch_like(c0, z)  # one batching of the body (as in _lm_loop)
         k, z, _, val, stop, done, hist, status, r, jac = jax.lax.while_loop(cond, body,
                                                                            c0)
         k = jnp.minimum(k, max_steps)
