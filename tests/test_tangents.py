@@ -5,18 +5,21 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from jax._src.interpreters import ad  # the fixpoint's linearisation (counted below)
+from jax._src.interpreters import ad, batching  # fixpoint passes (counted below)
 
 import jaxcoh as jc
 from jaxcoh import simulate, tangents
 from tests._util import ballistic_config, no_fluid
 
 
-def _geometric(e, instantiate):
-    """sum over 4 steps of a_k, a_k = e^k: 1 + e + e^2 + e^3 (per component)."""
+def _geometric(e, instantiate, prepare=None):
+    """sum over 4 steps of a_k, a_k = e^k: 1 + e + e^2 + e^3 (per component).
+    ``prepare(carry, e)``: applied to the loop's first carry."""
     carry = (jnp.ones(3), jnp.zeros(3), jnp.zeros((), jnp.int32))
     if instantiate:
         carry = tangents.instantiate(carry, e)
+    if prepare is not None:
+        carry = prepare(carry, e)
 
     def body(c, _):
         a, s, k = c
@@ -26,18 +29,23 @@ def _geometric(e, instantiate):
     return jnp.sum(s) + 0.0 * k
 
 
-def _count_linearisations(monkeypatch, fn, *args):
+def _count_calls(monkeypatch, owner, name, transform, fn, *args):
+    """Calls of ``owner.name`` while tracing ``transform(fn)(*args)``."""
     calls = []
-    orig = ad.linearize_jaxpr
+    orig = getattr(owner, name)
 
     def counted(*a, **k):
         calls.append(1)
         return orig(*a, **k)
 
-    monkeypatch.setattr(ad, "linearize_jaxpr", counted)
-    jax.make_jaxpr(jax.grad(fn))(*args)
-    monkeypatch.setattr(ad, "linearize_jaxpr", orig)
+    monkeypatch.setattr(owner, name, counted)
+    jax.make_jaxpr(transform(fn))(*args)
+    monkeypatch.setattr(owner, name, orig)
     return len(calls)
+
+
+def _count_linearisations(monkeypatch, fn, *args):
+    return _count_calls(monkeypatch, ad, "linearize_jaxpr", jax.grad, fn, *args)
 
 
 @pytest.mark.parametrize("e", [0.5, 0.9])
@@ -190,34 +198,7 @@ def test_remat_in_reverse_forwards_and_prunes_as_the_function_does():
 def _count_batchings(monkeypatch, fn, *args):
     """Batchings of loop bodies while tracing ``vmap(fn)`` (a loop's batching rule
     batches its body once per pass of its fixpoint)."""
-    from jax._src.interpreters import batching
-
-    calls = []
-    orig = batching.batch_jaxpr
-
-    def counted(*a, **k):
-        calls.append(1)
-        return orig(*a, **k)
-
-    monkeypatch.setattr(batching, "batch_jaxpr", counted)
-    out = jax.make_jaxpr(jax.vmap(fn))(*args)
-    monkeypatch.setattr(batching, "batch_jaxpr", orig)
-    return len(calls), out
-
-
-def _running_sum(e, batch):
-    """a_k = e^k over 4 steps, its running sum and a step counter (both start
-    unbatched under vmap over e)."""
-    carry = (e * jnp.ones(3), jnp.zeros(3), jnp.zeros((), jnp.int32))
-    if batch:
-        carry = tangents.batch_like(carry, e)
-
-    def body(c, _):
-        a, s, k = c
-        return (a * e, s + a, k + 1), None
-
-    (_, s, k), _ = jax.lax.scan(body, carry, None, length=4)
-    return s, k
+    return _count_calls(monkeypatch, batching, "batch_jaxpr", jax.vmap, fn, *args)
 
 
 def test_batch_like_batches_every_leaf_and_changes_no_value():
@@ -243,15 +224,14 @@ def test_batch_like_batches_every_leaf_and_changes_no_value():
 
 def test_the_scan_is_batched_once(monkeypatch):
     e = jnp.asarray([0.5, 0.9])
-    without, _ = _count_batchings(monkeypatch, lambda x: _running_sum(x, False), e)
-    with_, _ = _count_batchings(monkeypatch, lambda x: _running_sum(x, True), e)
-    # Without: the sum turns out batched after the first pass, so the body is
-    # batched again (the counter stays unbatched: that is the fixpoint).
-    assert (with_, without) == (1, 2), (with_, without)
-    for x in (0.5, 0.9):
-        s, k = _running_sum(jnp.asarray(x), True)
-        np.testing.assert_allclose(s, np.full(3, x + x**2 + x**3 + x**4), rtol=1e-12)
-        assert int(k) == 4
+    without = _count_batchings(monkeypatch, lambda x: _geometric(x, False), e)
+    with_ = _count_batchings(
+        monkeypatch, lambda x: _geometric(x, False, tangents.batch_like), e)
+    # Without: a turns out batched after the first pass, the running sum after the
+    # second, so the body is batched three times (the counter stays unbatched).
+    assert (with_, without) == (1, 3), (with_, without)
+    got = jax.vmap(lambda x: _geometric(x, False, tangents.batch_like))(e)
+    np.testing.assert_allclose(got, 3.0 * (1 + e + e**2 + e**3), rtol=1e-12)
 
 
 def test_a_vmapped_rollout_batches_fewer_bodies_and_gives_the_same_bits(monkeypatch):
@@ -271,10 +251,10 @@ def test_a_vmapped_rollout_batches_fewer_bodies_and_gives_the_same_bits(monkeypa
         s, _, tot, _ = simulate.rollout(step, params, s, nbrs, 12)
         return s.position, s.velocity, tot.wall_collisions
 
-    with_, _ = _count_batchings(monkeypatch, end, states)
+    with_ = _count_batchings(monkeypatch, end, states)
     got = jax.jit(jax.vmap(end))(states)
     monkeypatch.setattr(tangents, "batch_like", lambda tree, anchor: tree)
-    without, _ = _count_batchings(monkeypatch, end, states)
+    without = _count_batchings(monkeypatch, end, states)
     ref = jax.jit(jax.vmap(end))(states)
     assert with_ < without, (with_, without)
     for a, b in zip(got, ref, strict=True):
