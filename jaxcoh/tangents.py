@@ -101,23 +101,11 @@ def batch_like(tree, anchor):
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
-def remat_in_reverse(f):
-    """``jax.checkpoint(f)`` whose forward program is ``f``'s own.
-
-    Rematerialisation: the reverse pass keeps the call's inputs and recomputes its
-    intermediates. Outside differentiation a checkpoint is inlined, but a bare
-    ``jax.checkpoint`` still changes the program: JAX passes an output that is an
-    input straight through a loop or a ``cond`` (and prunes what only unused outputs
-    need), and cannot see through the checkpoint, so loop carries and fusions
-    change and results can differ in the last bit from ``f``'s (a run with fitted
-    buffers then differs from one with the start's). Here ``f`` is traced once to a
-    jaxpr; its passed-through outputs are returned as the inputs themselves, its
-    unread inputs and dead equations are dropped, and only the rest is
-    checkpointed, so a program that is not differentiated is ``f``'s.
-
-    ``f`` takes pytrees and returns one; it must take every traced value it uses
-    as an argument (so that forwarding sees them).
-    """
+def _forwarding(f, wrap):
+    """``f``'s outputs that are its inputs, passed straight through; the rest by
+    ``wrap(g, used)(*inputs read)``, ``g`` being ``f``'s program less those outputs
+    and its unread inputs (a flat function), ``used`` the indices of the inputs it
+    reads in ``f``'s flattened arguments."""
 
     def call(*args):
         flat, in_tree = jax.tree_util.tree_flatten(args)
@@ -139,8 +127,8 @@ def remat_in_reverse(f):
         pruned = jaxpr.replace(invars=[jaxpr.invars[k] for k in used],
                                outvars=[jaxpr.outvars[k] for k in made],
                                eqns=eqns[::-1], debug_info=None)
-        out = jax.checkpoint(jaxpr_as_fun(ClosedJaxpr(pruned, closed.consts)))(
-            *[flat[k] for k in used])
+        g = jaxpr_as_fun(ClosedJaxpr(pruned, closed.consts))
+        out = wrap(g, used, flat, in_tree, made)(*[flat[k] for k in used])
         made_out = dict(zip(made, out, strict=True))
         out_flat = [flat[j] if j is not None else made_out[k]
                     for k, j in enumerate(forward)]
@@ -148,3 +136,82 @@ def remat_in_reverse(f):
                                             out_flat)
 
     return call
+
+
+def remat_in_reverse(f):
+    """``jax.checkpoint(f)`` whose forward program is ``f``'s own.
+
+    Rematerialisation: the reverse pass keeps the call's inputs and recomputes its
+    intermediates. Outside differentiation a checkpoint is inlined, but a bare
+    ``jax.checkpoint`` still changes the program: JAX passes an output that is an
+    input straight through a loop or a ``cond`` (and prunes what only unused outputs
+    need), and cannot see through the checkpoint, so loop carries and fusions
+    change and results can differ in the last bit from ``f``'s (a run with fitted
+    buffers then differs from one with the start's). Here ``f`` is traced once to a
+    jaxpr; its passed-through outputs are returned as the inputs themselves, its
+    unread inputs and dead equations are dropped, and only the rest is
+    checkpointed, so a program that is not differentiated is ``f``'s.
+
+    ``f`` takes pytrees and returns one; it must take every traced value it uses
+    as an argument (so that forwarding sees them).
+    """
+    return _forwarding(f, lambda g, *_: jax.checkpoint(g))
+
+
+def forward_only(fast, full):
+    """A function that computes ``fast`` forwards and ``full`` when differentiated.
+
+    ``fast`` and ``full`` take the same pytrees and must return the same values
+    (``fast``: the same arithmetic on less work, e.g. on a prefix of a buffer that
+    holds the whole set). A program that is not differentiated runs ``fast``;
+    under ``jvp``, ``grad`` or ``linearize`` the values and derivatives are
+    ``full``'s, so a differentiated program holds ``full``'s derivative alone (not
+    one for each of ``fast``'s branches). Zero tangents stay symbolic through it
+    both ways, as without it; passed-through outputs are forwarded as in
+    :func:`remat_in_reverse`.
+    """
+    from jax.custom_derivatives import SymbolicZero
+
+    def wrap(g, used, flat, in_tree, made):
+        def full_flat(*xs):
+            vals = list(flat)  # unread inputs: any value of the right type serves
+            for k, x in zip(used, xs, strict=True):
+                vals[k] = x
+            out = jax.tree_util.tree_leaves(
+                full(*jax.tree_util.tree_unflatten(in_tree, vals)))
+            return [out[k] for k in made]
+
+        g = jax.custom_jvp(g)
+
+        def g_jvp(primals, tangents):
+            nz = [k for k, t in enumerate(tangents) if type(t) is not SymbolicZero]
+
+            def jvp(prim, tan):
+                def of_nonzero(*xs):
+                    vals = list(prim)
+                    for k, x in zip(nz, xs, strict=True):
+                        vals[k] = x
+                    return full_flat(*vals)
+                return jax.jvp(of_nonzero, [prim[k] for k in nz], tan)
+
+            tan = [tangents[k] for k in nz]
+            closed = jax.make_jaxpr(jvp)(list(primals), tan)
+            jaxpr = closed.jaxpr
+            # Which output tangents depend on an input tangent (the rest are zero).
+            dep = set(jaxpr.invars[len(primals):])
+            for eqn in jaxpr.eqns:
+                if any(isinstance(v, Var) and v in dep for v in eqn.invars):
+                    dep.update(eqn.outvars)
+            outs = jaxpr_as_fun(closed)(*primals, *tan)
+            n_out = len(outs) // 2
+            p_out, t_out = outs[:n_out], outs[n_out:]
+            t_out = [t if isinstance(v, Var) and v in dep
+                     else SymbolicZero(jax.typeof(p).to_tangent_aval())
+                     for t, v, p in zip(t_out, jaxpr.outvars[n_out:], p_out,
+                                        strict=True)]
+            return p_out, t_out
+
+        g.defjvp(g_jvp, symbolic_zeros=True)
+        return g
+
+    return _forwarding(fast, wrap)

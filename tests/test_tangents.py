@@ -261,3 +261,51 @@ def test_a_vmapped_rollout_batches_fewer_bodies_and_gives_the_same_bits(monkeypa
         np.testing.assert_array_equal(a, b)
     # The first two spheres bounce (gaps 0.5 mm and 10.5 mm at 1 m/s), the third not.
     np.testing.assert_array_equal(got[2], [1, 1, 0])
+
+
+def _fast_and_full():
+    """Equal values, distinguishable derivatives: ``fast`` is x + sg(x) (slope 1),
+    ``full`` 2 x (slope 2); a second output passes ``y`` through, a third is made
+    from ``y`` alone (its tangent is zero when only x moves)."""
+    def fast(x, y):
+        return x + jax.lax.stop_gradient(x), y, 3.0 * y
+
+    def full(x, y):
+        return 2.0 * x, y, 3.0 * y
+
+    return tangents.forward_only(fast, full)
+
+
+def test_forward_only_runs_fast_forwards_and_full_differentiated():
+    """The value is fast's (= full's); grad, jvp, jacfwd under vmap and a vmapped
+    grad all give full's slope 2, not fast's 1."""
+    f = _fast_and_full()
+    x, y = jnp.asarray([0.5, -1.5]), jnp.asarray(4.0)
+    out = jax.jit(f)(x, y)
+    np.testing.assert_array_equal(out[0], 2.0 * np.asarray(x))
+    assert float(out[1]) == 4.0 and float(out[2]) == 12.0
+    g = jax.grad(lambda x: jnp.sum(f(x, y)[0]))(x)
+    np.testing.assert_array_equal(g, [2.0, 2.0])
+    _, t = jax.jvp(lambda x: f(x, y)[0], (x,), (jnp.ones(2),))
+    np.testing.assert_array_equal(t, [2.0, 2.0])
+    np.testing.assert_array_equal(jax.jacfwd(lambda x: f(x, y)[0])(x), 2.0 * np.eye(2))
+    gv = jax.vmap(jax.grad(lambda x: f(x, y)[0]))(x)
+    np.testing.assert_array_equal(gv, [2.0, 2.0])
+    # Both inputs moving: y's output slopes are full's too (1 and 3).
+    _, ty = jax.jvp(lambda y: f(x, y)[1:], (y,), (1.0,))
+    assert [float(v) for v in ty] == [1.0, 3.0]
+
+
+def test_forward_only_keeps_zero_tangents_symbolic():
+    """Differentiated in x alone, the output made from y has a symbolic zero tangent,
+    as without the wrapper: sqrt(3 y - 12) at y = 4 has an infinite slope in y, and
+    an instantiated zero tangent would give 0 * inf = NaN in the x-gradient."""
+    f = _fast_and_full()
+    x, y = jnp.asarray([0.5, -1.5]), jnp.asarray(4.0)
+
+    def loss(x):
+        a, _, c = f(x, y)
+        return jnp.sum(a) + jnp.sqrt(c - 12.0)
+
+    np.testing.assert_array_equal(jax.grad(loss)(x), [2.0, 2.0])
+    np.testing.assert_array_equal(jax.jacfwd(loss)(x), [2.0, 2.0])
