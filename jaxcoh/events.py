@@ -18,7 +18,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 
-from jaxcoh import response, schedule, tangents, toi
+from jaxcoh import broad, response, schedule, tangents, toi
 from jaxcoh.flight import Bodies, take
 
 INF = jnp.inf
@@ -68,7 +68,9 @@ def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_
     """Apply the accepted pair events; bodies fly on from their time of impact.
 
     ``ri``, ``rj``: the path rows of each candidate's two bodies (gathered once per
-    round, for the time of impact and here)."""
+    round, for the time of impact and here). Returns (bodies, tally, each
+    candidate's relaxed stick probability, 0 where not accepted: the caller adds
+    its sum to ``merges_soft``)."""
     pi, pj = cand.i, cand.j
     t0 = jnp.maximum(ri["tp"], rj["tp"])
     t = jnp.where(acc_pair, t_pair, t0)
@@ -128,10 +130,9 @@ def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_
         pair_collisions=tally.pair_collisions + _count(acc_pair),
         pair_resting=tally.pair_resting + _count(acc_pair & out.resting),
         merges=tally.merges + _count(merge),
-        merges_soft=tally.merges_soft + jnp.sum(jnp.where(acc_pair, out.soft, 0.0)),
         cohesive=cohesive,
     )
-    return b, tally
+    return b, tally, jnp.where(acc_pair, out.soft, 0.0)
 
 
 def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, accept,
@@ -167,13 +168,88 @@ def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, 
     return b, tally
 
 
+def pair_times(config, path, b: Bodies, ri, rj, cand, ub):
+    """Absolute in-step time of impact of each candidate pair (inf for none), from
+    the path rows ``ri``, ``rj`` of its two bodies."""
+    dt = config.dt
+    pi, pj = cand.i, cand.j
+    t0, d0, d1, d2 = toi.relative_path(ri, rj)
+    reach = b.radius[pi] + b.radius[pj]
+    smax = dt - t0
+    s = toi.pair_toi(d0, d1, d2, reach, smax, b.v_rest[pi] + b.v_rest[pj], dt)
+    s_bridge = path.bridge(b, cand, d0, d1, d2, reach, smax, ub)
+    if s_bridge is not None:
+        separated = jnp.sum(d0 * d0, axis=-1) > reach * reach
+        s = jnp.where(separated & ~jnp.isfinite(s), s_bridge, s)
+    ok = cand.valid & b.alive[pi] & b.alive[pj]
+    return jnp.where(ok, t0 + s, INF)
+
+
+def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t_abs,
+                 near_pair, tally: Tally, page: int):
+    """The pair part of a round on the candidate buffer's pages of ``page`` slots
+    that hold candidates (a loop up to the count; forwards only): the times of
+    impact page by page, the schedule on the whole buffer (the pages beyond the
+    count hold no candidate: inf), the accepted events applied page by page. Every
+    body is in at most one accepted event, so a page changes only bodies no other
+    page changes, and the results are the whole buffer's."""
+    n = b.x.shape[0]
+    size = cand.size
+    used = (jnp.minimum(cand.count, size) + page - 1) // page
+
+    def sl(a, p):
+        return jax.lax.dynamic_slice_in_dim(a, p * page, page)
+
+    def pairs_of(p):
+        return broad.Pairs(i=sl(cand.i, p), j=sl(cand.j, p), valid=sl(cand.valid, p),
+                           count=cand.count)
+
+    def times(carry):
+        p, t_all = carry
+        c = pairs_of(p)
+        t = pair_times(config, path, b, take(rows, c.i), take(rows, c.j), c,
+                       None if ub is None else sl(ub, p))
+        return p + 1, jax.lax.dynamic_update_slice_in_dim(t_all, t, p * page, 0)
+
+    t0 = jnp.full((size,), INF, b.x.dtype)
+    _, t_pair = jax.lax.while_loop(lambda c: c[0] < used, times, (jnp.int32(0), t0))
+    acc_pair, pmin = schedule.accept(n, cand.i, cand.j, t_pair, t_wall)
+    owner = schedule.owners(n, cand.i, cand.j, acc_pair)
+    n_pair = _count(acc_pair)
+
+    def apply_page(carry):
+        p, b, tally, soft_all = carry
+        c = pairs_of(p)
+        o = p * page
+        # The owner rows of this page, as rows of its own concat(i side, j side).
+        own = jnp.where((owner >= o) & (owner < o + page), owner - o,
+                        jnp.where((owner >= size + o) & (owner < size + o + page),
+                                  owner - size - o + page, -1))
+        b, tally, soft = apply_pairs(config, law, params, path, b, take(rows, c.i),
+                                     take(rows, c.j), c, sl(t_pair, p), sl(acc_pair, p),
+                                     own, t_abs, sl(near_pair, p), tally)
+        return p + 1, b, tally, jax.lax.dynamic_update_slice_in_dim(soft_all, soft, o, 0)
+
+    def pairs_on(args):
+        b, tally = args
+        _, b, tally, soft = jax.lax.while_loop(
+            lambda c: c[0] < used, apply_page,
+            (jnp.int32(0), b, tally, jnp.zeros((size,), b.x.dtype)))
+        return b, tally.replace(merges_soft=tally.merges_soft + jnp.sum(soft))
+
+    b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
+    return b, tally, pmin, owner, n_pair
+
+
 def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
-                    near, tally: Tally, with_pairs: bool, last=False):
+                    near, tally: Tally, with_pairs: bool, last=False, page=None):
     """One round; returns (bodies, tally, number of accepted events).
 
     ``near`` is (pairs, walls) in contact at the step start
     (:func:`jaxcoh.resting.persisting`): only those contacts can be resting.
-    ``last``: this is the step's last round (:func:`apply_walls`).
+    ``last``: this is the step's last round (:func:`apply_walls`). ``page``: work on
+    the candidate buffer in pages of that many slots, up to the count
+    (:func:`_paged_pairs`; not differentiable), or on the whole buffer (None).
     """
     n = b.x.shape[0]
     dt = config.dt
@@ -184,26 +260,21 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
 
     def pairs_round(args):
         b, tally = args
+        if page:
+            return _paged_pairs(config, law, params, path, b, rows, t_wall, cand, ub,
+                                t_abs, near[0], tally, page)
         pi, pj = cand.i, cand.j
         ri, rj = take(rows, pi), take(rows, pj)
-        t0, d0, d1, d2 = toi.relative_path(ri, rj)
-        reach = b.radius[pi] + b.radius[pj]
-        smax = dt - t0
-        s = toi.pair_toi(d0, d1, d2, reach, smax, b.v_rest[pi] + b.v_rest[pj], dt)
-        s_bridge = path.bridge(b, cand, d0, d1, d2, reach, smax, ub)
-        if s_bridge is not None:
-            separated = jnp.sum(d0 * d0, axis=-1) > reach * reach
-            s = jnp.where(separated & ~jnp.isfinite(s), s_bridge, s)
-        ok = cand.valid & b.alive[pi] & b.alive[pj]
-        t_pair = jnp.where(ok, t0 + s, INF)
+        t_pair = pair_times(config, path, b, ri, rj, cand, ub)
         acc_pair, pmin = schedule.accept(n, pi, pj, t_pair, t_wall)
         owner = schedule.owners(n, pi, pj, acc_pair)
         n_pair = _count(acc_pair)
 
         def pairs_on(args):
             b, tally = args
-            return apply_pairs(config, law, params, path, b, ri, rj, cand, t_pair,
-                               acc_pair, owner, t_abs, near[0], tally)
+            b, tally, soft = apply_pairs(config, law, params, path, b, ri, rj, cand,
+                                         t_pair, acc_pair, owner, t_abs, near[0], tally)
+            return b, tally.replace(merges_soft=tally.merges_soft + jnp.sum(soft))
 
         b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
         return b, tally, pmin, owner, n_pair
@@ -232,7 +303,7 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
 
 
 def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near,
-               tally: Tally):
+               tally: Tally, page=None):
     """``config.n_rounds`` pair-and-wall rounds, then ``config.wall_rounds`` wall-only
     rounds, in one loop whose body is compiled once (the kind of round is a
     conditional on the round's index). Once a round accepts nothing, the remaining
@@ -244,7 +315,7 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
     n_pair_rounds, count = config.n_rounds, config.n_rounds + config.wall_rounds
     if count == 1:  # one round: nothing to skip, so no loop and no conditional
         b, tally, _ = collision_round(config, law, wall_law, params, path, b, cand, ub,
-                                      t_abs, near, tally, True, True)
+                                      t_abs, near, tally, True, True, page)
         return b, tally
 
     # Each round is rematerialised in the reverse pass (tangents.remat_in_reverse;
@@ -265,7 +336,8 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
     def one_round(b, tally, params, cand, ub, t_abs, near, pairs, last):
         b, tally, events = collision_round(config, law, wall_law, params, path, b,
                                            cand, ub, t_abs, near, tally,
-                                           pairs if static is None else static, last)
+                                           pairs if static is None else static, last,
+                                           page)
         return b, tally, events == 0
 
     def body(i, carry):
@@ -285,3 +357,51 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
                                 (b.x, b.v, params))
     b, tally, _ = jax.lax.fori_loop(0, count, body, carry)
     return b, tally
+
+
+#: A candidate buffer of at least this many slots is worked on in pages of an
+#: eighth of it, up to the count, by a step that is not differentiated
+#: (:func:`rounds`).
+PAGE_FROM = 1024
+
+
+def page_size(size: int):
+    """The page of a ``size``-slot candidate buffer's rounds, or None (no pages)."""
+    return -(-size // 8) if size >= PAGE_FROM else None
+
+
+def rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near,
+           tally: Tally):
+    """:func:`run_rounds` whose pair work follows the candidate count, not the buffer.
+
+    A program that is not differentiated runs the pair part of each round on the
+    pages of the candidate buffer that hold candidates (:func:`page_size`; the set
+    is compacted, so those are the first pages), with the same results as on the
+    whole buffer; differentiated, the rounds run on the whole buffer
+    (:func:`jaxcoh.tangents.forward_only`), so a gradient holds one derivative of
+    the rounds, as without pages."""
+    args = (b, tally, params, cand, ub, t_abs, near)
+    page = page_size(cand.size)
+
+    def whole(b, tally, params, cand, ub, t_abs, near):
+        return run_rounds(config, law, wall_law, params, path, b, cand, ub, t_abs, near,
+                          tally)
+
+    if page is None:
+        return whole(*args)
+
+    def paged(b, tally, params, cand, ub, t_abs, near):
+        pad = 8 * page - cand.size  # the last page is whole
+
+        def ext(a, fill):
+            return jnp.concatenate([a, jnp.full((pad,) + a.shape[1:], fill, a.dtype)])
+
+        if pad:
+            cand = broad.Pairs(i=ext(cand.i, 0), j=ext(cand.j, 0),
+                               valid=ext(cand.valid, False), count=cand.count)
+            ub = None if ub is None else ext(ub, 1.0)
+            near = (ext(near[0], False), near[1])
+        return run_rounds(config, law, wall_law, params, path, b, cand, ub, t_abs, near,
+                          tally, page)
+
+    return tangents.forward_only(paged, whole)(*args)

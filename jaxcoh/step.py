@@ -187,8 +187,8 @@ def make_step(config: Config):
         # Collision rounds (only contacts that touch at the step start can rest).
         near = resting.persisting(b.x, b.v, b.radius, b.alive, a_scale, cand, bx)
         tally = events.Tally.zeros(config.capacity, config.dim, b.x.dtype)
-        b, tally = events.run_rounds(config, law, wall_law, params, path, b, cand, ub,
-                                     state.time, near, tally)
+        b, tally = events.rounds(config, law, wall_law, params, path, b, cand, ub,
+                                 state.time, near, tally)
 
         # Flight to the step end; projection, resting contacts and friction there.
         xf, vf = path.finish(b)

@@ -162,6 +162,58 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, monkeypatch):
             assert np.all(got[k:] == 0)
 
 
+@pytest.mark.parametrize("brownian", [False, True])
+def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
+    """A fast start that settles (48 bodies at 0.5 m/s rms, every pair a slot: 1128,
+    pages of 141) holds candidates in several pages of the buffer at the start and
+    in one by the end. The rollout, its event counts and its forward-mode
+    derivative in e (whole buffer when differentiated) equal those of the same step
+    without pages (PAGE_FROM above the buffer), bit for bit. With Brownian flights
+    (each pair's bridge draw read from its page) the event counts are equal and the
+    state to rounding: XLA:CPU fuses the flight's arithmetic inside the paged loops
+    differently, and a few values differ in the last bit (1 of 96 positions by
+    1 ulp in this run)."""
+    from jaxcoh import events, scenarios
+    from jaxcoh.step import make_counts
+
+    case = scenarios.load_case("demo").override(particles=dict(n=48, velocity_rms=0.5))
+    cfg, p, st = scenarios.build(case)
+    cfg = cfg.replace(pair_capacity=48 * 47 // 2, brownian=brownian)
+    lst = jc.allocate(cfg, st)
+    assert events.page_size(cfg.pairs) == 141
+
+    def run(page_from):
+        monkeypatch.setattr(events, "PAGE_FROM", page_from)
+        step = jc.make_step(cfg)
+
+        def out(e):
+            s, _, tot, _ = rollout(step, p.replace(restitution=e), st, lst, 250)
+            return kinetic_energy(s), (s, tot)
+
+        _, (s, tot) = compiling.jit(out)(p.restitution)
+        ke, dke = compiling.jit(lambda e: jax.jvp(lambda e: out(e)[0], (e,), (1.0,)))(
+            p.restitution)
+        return s, tot, ke, dke
+
+    s1, tot1, ke1, d1 = run(events.PAGE_FROM)
+    s0, tot0, ke0, d0 = run(10**9)
+    counts = jax.jit(lambda s: make_counts(cfg)(p, s, lst)[0])
+    assert int(counts(st)) > 3 * 141 and int(counts(s1)) <= 141, (counts(st), counts(s1))
+    assert int(tot1.pair_collisions) > 0 and int(tot1.merges) > 0
+    for f in ("pair_collisions", "wall_collisions", "pair_resting", "merges", "status"):
+        assert int(getattr(tot1, f)) == int(getattr(tot0, f)), f
+    same = np.testing.assert_array_equal
+    if brownian:
+        def same(a, b, name=""):
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=name)
+    for f in ("position", "velocity", "spin", "radius", "alive", "n_primary"):
+        same(np.asarray(getattr(s1, f)), np.asarray(getattr(s0, f)), f)
+    for f in ("merges_soft", "cohesive_impulse", "wall_impulse"):
+        same(np.asarray(getattr(tot1, f)), np.asarray(getattr(tot0, f)), f)
+    same(np.asarray([ke1, d1]), np.asarray([ke0, d0]))
+    assert np.isfinite(float(d1)) and float(d1) != 0.0
+
+
 def test_step_end_touching_set_holds_every_contact_the_solvers_count():
     """The step-end touching set (``resting.end_slack``) holds every pair that
     ``resting.contacts`` counts as touching, for any resting-speed scale; and a fast
