@@ -8,7 +8,9 @@ bodies fly on from the time of impact. A body reads its new values from the one 
 it is in (a gather per field); merge arithmetic runs only when a pair merges, and the
 pair response only when a pair event was accepted. :func:`run_rounds` repeats rounds
 and skips the rest once a round accepts nothing (nothing changed, so nothing new can
-be found).
+be found). :func:`rounds`, what the step calls, works on the pages of a large
+candidate buffer that hold candidates (forwards only), so that its cost follows the
+candidate count and not the buffer sized for a fast start.
 """
 
 from __future__ import annotations
