@@ -55,14 +55,18 @@ def first_true(mask, size: int):
     """
     cs = jnp.cumsum(mask, dtype=jnp.int32)
     count = cs[-1] if mask.shape[0] else jnp.zeros((), jnp.int32)
-    queries = jnp.arange(1, size + 1, dtype=jnp.int32)
-
-    def search(method):
-        return lambda c, q: jnp.searchsorted(c, q, side="left", method=method)
-
-    sel = jax.lax.platform_dependent(cs, queries, cpu=search(SEARCH_CPU),
-                                     default=search(SEARCH_OTHER))
+    sel = search(cs, jnp.arange(1, size + 1, dtype=jnp.int32))
     return jnp.where(sel < mask.shape[0], sel, 0), count
+
+
+def search(cs, queries):
+    """For each query q, the index of the q-th True entry of a mask whose running
+    count is ``cs`` (``cs.size`` when there are fewer than q)."""
+    def method(m):
+        return lambda c, q: jnp.searchsorted(c, q, side="left", method=m)
+
+    return jax.lax.platform_dependent(cs, queries, cpu=method(SEARCH_CPU),
+                                      default=method(SEARCH_OTHER))
 
 
 #: ``jnp.searchsorted``'s method in :func:`first_true` on XLA:CPU: the binary search

@@ -192,9 +192,10 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
     """The pair part of a round on the candidate buffer's pages of ``page`` slots
     that hold candidates (a loop up to the count; forwards only): the times of
     impact page by page, the schedule on the whole buffer (the pages beyond the
-    count hold no candidate: inf), the accepted events applied page by page. Every
-    body is in at most one accepted event, so a page changes only bodies no other
-    page changes, and the results are the whole buffer's."""
+    count hold no candidate: inf), then the response on the accepted events alone,
+    compacted into pages of ``page``. Every body is in at most one accepted event,
+    so a page changes only bodies no other page changes, and the results are the
+    whole buffer's."""
     n = b.x.shape[0]
     size = cand.size
     used = (jnp.minimum(cand.count, size) + page - 1) // page
@@ -219,23 +220,33 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
     owner = schedule.owners(n, cand.i, cand.j, acc_pair)
     n_pair = _count(acc_pair)
 
+    # The accepted events, compacted page by page (the q-th accepted candidate is
+    # the first with a running count of q): the response runs on them alone.
+    running = jnp.cumsum(acc_pair, dtype=jnp.int32)
+    local = jnp.arange(page, dtype=jnp.int32)
+
     def apply_page(carry):
         p, b, tally, soft_all = carry
-        c = pairs_of(p)
-        o = p * page
-        # The owner rows of this page, as rows of its own concat(i side, j side).
-        own = jnp.where((owner >= o) & (owner < o + page), owner - o,
-                        jnp.where((owner >= size + o) & (owner < size + o + page),
-                                  owner - size - o + page, -1))
+        q = p * page + local
+        rows_k = jnp.minimum(broad.search(running, q + 1), size - 1)
+        acc = q < n_pair
+        c = broad.Pairs(i=cand.i[rows_k], j=cand.j[rows_k], valid=acc, count=n_pair)
+        # Each body's event, as a row of this page's concat(i side, j side).
+        at = jnp.full((size,), -1, jnp.int32).at[jnp.where(acc, rows_k, size)].set(
+            local, mode="drop")
+        side_j = owner >= size
+        slot = at[jnp.where(side_j, owner - size, jnp.maximum(owner, 0))]
+        own = jnp.where((owner >= 0) & (slot >= 0), slot + page * side_j, -1)
         b, tally, soft = apply_pairs(config, law, params, path, b, take(rows, c.i),
-                                     take(rows, c.j), c, sl(t_pair, p), sl(acc_pair, p),
-                                     own, t_abs, sl(near_pair, p), tally)
-        return p + 1, b, tally, jax.lax.dynamic_update_slice_in_dim(soft_all, soft, o, 0)
+                                     take(rows, c.j), c, t_pair[rows_k], acc, own, t_abs,
+                                     near_pair[rows_k], tally)
+        soft_all = soft_all.at[jnp.where(acc, rows_k, size)].set(soft, mode="drop")
+        return p + 1, b, tally, soft_all
 
     def pairs_on(args):
         b, tally = args
         _, b, tally, soft = jax.lax.while_loop(
-            lambda c: c[0] < used, apply_page,
+            lambda c: c[0] * page < n_pair, apply_page,
             (jnp.int32(0), b, tally, jnp.zeros((size,), b.x.dtype)))
         return b, tally.replace(merges_soft=tally.merges_soft + jnp.sum(soft))
 
