@@ -103,9 +103,10 @@ def batch_like(tree, anchor):
 
 def _forwarding(f, wrap):
     """``f``'s outputs that are its inputs, passed straight through; the rest by
-    ``wrap(g, used)(*inputs read)``, ``g`` being ``f``'s program less those outputs
-    and its unread inputs (a flat function), ``used`` the indices of the inputs it
-    reads in ``f``'s flattened arguments."""
+    ``wrap(g, used, in_tree, made)(*flat inputs)``: ``g`` is ``f``'s program less
+    those outputs and its unread inputs (a flat function of the inputs it reads),
+    ``used`` their indices among ``f``'s flattened arguments, ``in_tree`` the
+    arguments' structure and ``made`` the indices of the outputs ``g`` returns."""
 
     def call(*args):
         flat, in_tree = jax.tree_util.tree_flatten(args)
@@ -128,7 +129,7 @@ def _forwarding(f, wrap):
                                outvars=[jaxpr.outvars[k] for k in made],
                                eqns=eqns[::-1], debug_info=None)
         g = jaxpr_as_fun(ClosedJaxpr(pruned, closed.consts))
-        out = wrap(g, used, flat, in_tree, made)(*[flat[k] for k in used])
+        out = wrap(g, used, in_tree, made)(*flat)
         made_out = dict(zip(made, out, strict=True))
         out_flat = [flat[j] if j is not None else made_out[k]
                     for k, j in enumerate(forward)]
@@ -155,7 +156,10 @@ def remat_in_reverse(f):
     ``f`` takes pytrees and returns one; it must take every traced value it uses
     as an argument (so that forwarding sees them).
     """
-    return _forwarding(f, lambda g, *_: jax.checkpoint(g))
+    def wrap(g, used, *_):
+        return lambda *xs: jax.checkpoint(g)(*[xs[k] for k in used])
+
+    return _forwarding(f, wrap)
 
 
 def forward_only(fast, full):
@@ -172,16 +176,18 @@ def forward_only(fast, full):
     """
     from jax.custom_derivatives import SymbolicZero
 
-    def wrap(g, used, flat, in_tree, made):
+    def wrap(g, used, in_tree, made):
+        # Every input is an argument (the rule runs full on them: nothing is closed
+        # over, and the rule may run after the trace that called it has ended).
         def full_flat(*xs):
-            vals = list(flat)  # unread inputs: any value of the right type serves
-            for k, x in zip(used, xs, strict=True):
-                vals[k] = x
             out = jax.tree_util.tree_leaves(
-                full(*jax.tree_util.tree_unflatten(in_tree, vals)))
+                full(*jax.tree_util.tree_unflatten(in_tree, list(xs))))
             return [out[k] for k in made]
 
-        g = jax.custom_jvp(g)
+        def read(*xs):
+            return g(*[xs[k] for k in used])
+
+        f = jax.custom_jvp(read)
 
         def g_jvp(primals, tangents):
             nz = [k for k, t in enumerate(tangents) if type(t) is not SymbolicZero]
@@ -211,7 +217,7 @@ def forward_only(fast, full):
                                         strict=True)]
             return p_out, t_out
 
-        g.defjvp(g_jvp, symbolic_zeros=True)
-        return g
+        f.defjvp(g_jvp, symbolic_zeros=True)
+        return f
 
     return _forwarding(fast, wrap)

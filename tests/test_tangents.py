@@ -309,3 +309,27 @@ def test_forward_only_keeps_zero_tangents_symbolic():
 
     np.testing.assert_array_equal(jax.grad(loss)(x), [2.0, 2.0])
     np.testing.assert_array_equal(jax.jacfwd(loss)(x), [2.0, 2.0])
+
+
+def test_forward_only_in_a_scan_gives_full_the_inputs_fast_does_not_read():
+    """``full`` may read an input that ``fast`` does not: here full = 2 x +
+    y (x - sg(x)), of value 2 x and slope 2 + y. Inside a scan, whose body is
+    differentiated after its trace has ended, the rule gets y's value: the slope
+    over three steps is 2.25^3 at y = 0.25 (8 with y lost to a placeholder zero)."""
+    def fast(x, y):
+        return x + jax.lax.stop_gradient(x)
+
+    def full(x, y):
+        return 2.0 * x + y * (x - jax.lax.stop_gradient(x))
+
+    f = tangents.forward_only(fast, full)
+
+    def loop(x, y):
+        def body(c, _):
+            return f(c, y), None
+        return jax.lax.scan(body, x, None, length=3)[0]
+
+    x, y = 0.5, jnp.asarray(0.25)
+    out, t = jax.jvp(lambda x: loop(x, y), (x,), (1.0,))
+    np.testing.assert_allclose([out, t], [x * 8.0, 2.25**3], rtol=1e-15)
+    np.testing.assert_allclose(jax.grad(loop)(x, y), 2.25**3, rtol=1e-15)
