@@ -16,6 +16,7 @@ candidate count and not the buffer sized for a fast start.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -220,12 +221,9 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
     owner = schedule.owners(n, cand.i, cand.j, acc_pair)
     n_pair = _count(acc_pair)
 
-    # The accepted events, compacted page by page (the q-th accepted candidate is
-    # the first with a running count of q): the response runs on them alone.
-    running = jnp.cumsum(acc_pair, dtype=jnp.int32)
     local = jnp.arange(page, dtype=jnp.int32)
 
-    def apply_page(carry):
+    def apply_page(running, carry):
         p, b, tally, soft_all = carry
         q = p * page + local
         rows_k = jnp.minimum(broad.search(running, q + 1), size - 1)
@@ -245,8 +243,11 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
 
     def pairs_on(args):
         b, tally = args
+        # The accepted events, compacted page by page (the q-th accepted candidate
+        # is the first with a running count of q): the response runs on them alone.
+        running = jnp.cumsum(acc_pair, dtype=jnp.int32)
         _, b, tally, soft = jax.lax.while_loop(
-            lambda c: c[0] * page < n_pair, apply_page,
+            lambda c: c[0] * page < n_pair, functools.partial(apply_page, running),
             (jnp.int32(0), b, tally, jnp.zeros((size,), b.x.dtype)))
         return b, tally.replace(merges_soft=tally.merges_soft + jnp.sum(soft))
 
