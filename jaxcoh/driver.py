@@ -250,7 +250,7 @@ def load_checkpoint(path, config, state_like) -> dict:
                              "simulation's neighbour list; delete it to start afresh")
         nbrs = jax.tree.unflatten(treedef, [
             jnp.asarray(a, dtype=b.dtype) for a, b in zip(saved, leaves, strict=True)])
-        total = StepInfo(**{f.name: jnp.asarray(z["total/" + f.name])
+        total = StepInfo(**{f.name: np.asarray(z["total/" + f.name])
                             for f in dataclasses.fields(StepInfo)})
         frames = {k[len("frames/"):]: z[k] for k in z.files if k.startswith("frames/")}
     return dict(state=state, nbrs=nbrs, total=total, chunk=meta["chunk"], alloc=alloc,
@@ -367,6 +367,10 @@ class Driver:
         """Make the accepted chunk's output the current state."""
         raise NotImplementedError
 
+    def host_array(self, x) -> np.ndarray:
+        """A device array (a chunk's totals) as a host array."""
+        return np.asarray(x)
+
     def host_record(self, rec):
         return jax.tree.map(np.asarray, rec)
 
@@ -410,6 +414,9 @@ class Driver:
             if failed.size:
                 self.fail(status, failed, k * self.chunk_steps, new)
             self.commit(new)
+            # On the host: eager jnp arithmetic here would compile a small program
+            # for each field the first time (0.3 s in the demo's second chunk).
+            tot = jax.tree.map(self.host_array, tot)
             self.total = tot if self.total is None else self.total.accumulate(tot)
             if rec is not None:
                 self.frames.add(self.host_record(rec))

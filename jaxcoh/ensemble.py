@@ -569,7 +569,7 @@ class _EnsembleDriver(driver.Driver):
     def restore(self, state, nbrs, total):
         self.nbrs = nbrs
         self.s_dev, self.n_dev = self.to_mesh(state), self.to_mesh(nbrs)
-        self.total = self.to_mesh(total)
+        self.total = jax.tree.map(_host, self.to_mesh(total))  # totals stay on the host
 
     def advance(self):
         s, n, tot, rec = self.ens.chunk(self.p_dev, self.s_dev, self.n_dev)
@@ -607,6 +607,9 @@ class _EnsembleDriver(driver.Driver):
 
     def commit(self, new):
         self.s_dev, self.n_dev = new
+
+    def host_array(self, x):
+        return _host(x)
 
     def host_record(self, rec):
         return jax.tree.map(lambda v: _host(v)[: self.size], rec)

@@ -26,6 +26,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from jaxcoh import broad, cohesion, contact, events, fluid, resting
 from jaxcoh import flight as flight_mod
@@ -90,7 +91,9 @@ class StepInfo:
         for f in dataclasses.fields(self):
             a, b = getattr(self, f.name), getattr(info, f.name)
             how = f.metadata["accumulate"]
-            out[f.name] = a | b if how == OR else (jnp.maximum(a, b) if how == MAX
+            # numpy's on host arrays (the drivers' totals), jnp's on traced ones.
+            maximum = np.maximum if isinstance(a, np.ndarray) else jnp.maximum
+            out[f.name] = a | b if how == OR else (maximum(a, b) if how == MAX
                                                    else a + b)
         return StepInfo(**out)
 
