@@ -317,7 +317,7 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
 
 
 def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near,
-               tally: Tally, page=None):
+               tally: Tally, page=None, early=False):
     """``config.n_rounds`` pair-and-wall rounds, then ``config.wall_rounds`` wall-only
     rounds, in one loop whose body is compiled once (the kind of round is a
     conditional on the round's index). Once a round accepts nothing, the remaining
@@ -325,7 +325,11 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
     still correct): a quiet round had no event left to accept, pair or wall (the
     schedule always accepts the earliest), so no later round, of either kind, would
     find one. The very last round makes slow wall impacts plastic
-    (:func:`apply_walls`)."""
+    (:func:`apply_walls`). ``early``: the loop stops at the first quiet round
+    (:func:`jaxcoh.tangents.until`; not differentiable in reverse mode), instead of
+    skipping the remaining rounds one conditional at a time.
+
+    ``page``: see :func:`collision_round`."""
     n_pair_rounds, count = config.n_rounds, config.n_rounds + config.wall_rounds
     if count == 1:  # one round: nothing to skip, so no loop and no conditional
         b, tally, _ = collision_round(config, law, wall_law, params, path, b, cand, ub,
@@ -355,13 +359,9 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
         return b, tally, events == 0
 
     def body(i, carry):
-        b, tally, done = carry
-
-        def go(args):
-            return one_round(*args, params, cand, ub, t_abs, near, i < n_pair_rounds,
-                             i == count - 1)
-
-        return jax.lax.cond(done, lambda args: (*args, done), go, (b, tally))
+        b, tally, _ = carry
+        return one_round(b, tally, params, cand, ub, t_abs, near, i < n_pair_rounds,
+                         i == count - 1)
 
     # Event times and the tallies depend on what the paths do, and every carry is
     # batched where the bodies or parameters are (jaxcoh.tangents: one trace, one
@@ -369,7 +369,7 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
     tp, tally = tangents.instantiate((b.tp, tally), (b.x, b.v))
     carry = tangents.batch_like((b.replace(tp=tp), tally, jnp.asarray(False)),
                                 (b.x, b.v, params))
-    b, tally, _ = jax.lax.fori_loop(0, count, body, carry)
+    b, tally, _ = tangents.until(count, body, carry, lambda c: ~c[2], early)
     return b, tally
 
 
@@ -401,11 +401,8 @@ def rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near
         return run_rounds(config, law, wall_law, params, path, b, cand, ub, t_abs, near,
                           tally)
 
-    if page is None:
-        return whole(*args)
-
-    def paged(b, tally, params, cand, ub, t_abs, near):
-        pad = 8 * page - cand.size  # the last page is whole
+    def fast(b, tally, params, cand, ub, t_abs, near):
+        pad = 8 * page - cand.size if page else 0  # the last page is whole
 
         def ext(a, fill):
             return jnp.concatenate([a, jnp.full((pad,) + a.shape[1:], fill, a.dtype)])
@@ -416,6 +413,6 @@ def rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near
             ub = None if ub is None else ext(ub, 1.0)
             near = (ext(near[0], False), near[1])
         return run_rounds(config, law, wall_law, params, path, b, cand, ub, t_abs, near,
-                          tally, page)
+                          tally, page, early=True)
 
-    return tangents.forward_only(paged, whole)(*args)
+    return tangents.forward_only(fast, whole)(*args)

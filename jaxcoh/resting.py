@@ -143,6 +143,15 @@ def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
     changes split by mass, scaled by the inverse number of active contacts of the
     busier body. Returns (q, the change of q by the walls (n, dim), the normal
     impulse-rate magnitude of each pair).
+
+    The sweeps stop once one finds nothing to cancel (the remaining ones are
+    skipped, one conditional each). A ``while_loop`` that ends there instead (as the
+    collision rounds and the projection do forwards, :func:`jaxcoh.tangents.until`)
+    runs the same sweeps, but XLA:CPU fuses them differently and some results
+    differ in the last bit; a pile that chatters (test_pile_at_rest_has_no_chatter)
+    amplifies that, and test_pile_settles_and_stays's pile then moved 1.06e-3 r in
+    1e4 steps instead of 4.5e-4 r, beyond its bound of 1e-3 r. So it is not used
+    here.
     """
     pi, pj = pairs.i, pairs.j
     n_slots = q.shape[0]
@@ -172,16 +181,17 @@ def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
         pair_fn = pair_fn + amount * jnp.where(hi_ & hj_, 0.0,
                                                mi * wi + jnp.where(hi_, mj, 0.0))
         held = held.at[both].max(jnp.concatenate([act & hj_, act & hi_]))
-        return q, wall_dq, pair_fn, held, jnp.any(act)
-
-    def body(_, carry):
-        return jax.lax.cond(carry[-1], _remat(sweep), lambda c: c, carry)
+        # A pair of two held bodies presses on but moves nothing (both weights are
+        # 0): a sweep whose only active pairs are such changes nothing, and neither
+        # would the next, so the sweeps stop there.
+        return q, wall_dq, pair_fn, held, jnp.any(act & ~(hi_ & hj_))
 
     # The sums start at zero but follow q (jaxcoh.tangents: one trace of the sweep).
     sums = tangents.instantiate((jnp.zeros_like(q), jnp.zeros_like(mi)), q)
     carry = tangents.batch_like((q, *sums, jnp.any(lo | hi, axis=-1), jnp.asarray(True)),
                                 (q, n, mi))
-    q, wall_dq, pair_fn, _, _ = jax.lax.fori_loop(0, sweeps, body, carry)
+    q, wall_dq, pair_fn, _, _ = tangents.until(sweeps, lambda _, c: _remat(sweep)(c),
+                                               carry, lambda c: c[-1], early=False)
     q, dq = walls(q)
     return q, wall_dq + dq, pair_fn
 
@@ -337,13 +347,29 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     immovable). Returns (x, number of overlaps beyond tol before the projection, the
     largest relative overlap).
     """
-    pi, pj = pairs.i, pairs.j
-    ok = pairs.valid & alive[pi] & alive[pj]
-    r = radius[:, None]
     rel_pair, rel_wall = overlaps(x, radius, alive, pairs, box)
     n_over = (jnp.sum(rel_pair > tol, dtype=jnp.int32)
               + jnp.sum(rel_wall > tol, dtype=jnp.int32))
     max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), jnp.max(rel_wall, initial=0.0))
+
+    def solve(early):
+        return lambda *a: _project_sweeps(*a, tol=tol, sweeps=sweeps, early=early)
+
+    # The sweeps stop once one moves nothing (forwards the loop ends there).
+    x = jax.lax.cond(n_over > 0, tangents.forward_only(solve(True), solve(False)),
+                     lambda x, *_: x, x, radius, mass, alive, pairs, box)
+    r = radius[:, None]
+    # Walls are immovable: every centre ends at least r from every wall, exactly.
+    lo = jnp.minimum(r, 0.5 * box)
+    x = jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
+    return x, n_over, max_over
+
+
+def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early: bool):
+    """:func:`project`'s Jacobi sweeps (up to ``sweeps``, until one moves nothing)."""
+    pi, pj = pairs.i, pairs.j
+    ok = pairs.valid & alive[pi] & alive[pj]
+    r = radius[:, None]
     wi = mass[pj] / (mass[pi] + mass[pj])
     both = jnp.concatenate([pi, pj])
 
@@ -362,15 +388,6 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
                                             (push * (1.0 - wi))[:, None] * n]))
         return clamp(x), jnp.any(push > 0)
 
-    def body(_, carry):
-        return jax.lax.cond(carry[1], _remat(sweep), lambda c: c, carry)
-
-    def solve(x):
-        carry = tangents.batch_like((x, jnp.asarray(True)), (x, radius))
-        return jax.lax.fori_loop(0, sweeps, body, carry)[0]
-
-    x = jax.lax.cond(n_over > 0, solve, lambda x: x, x)
-    # Walls are immovable: every centre ends at least r from every wall, exactly.
-    lo = jnp.minimum(r, 0.5 * box)
-    x = jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
-    return x, n_over, max_over
+    carry = tangents.batch_like((x, jnp.asarray(True)), (x, radius))
+    return tangents.until(sweeps, lambda _, c: _remat(sweep)(c), carry, lambda c: c[1],
+                          early)[0]

@@ -17,6 +17,11 @@ loops multiply those passes.
 :func:`remat_in_reverse` is ``jax.checkpoint`` for a loop body whose forward program
 must stay the body's own (a bare checkpoint hides passed-through outputs from JAX's
 forwarding, and results then differ in the last bit).
+
+:func:`forward_only` computes a cheaper function forwards and the full one when
+differentiated, and :func:`until` is the loop that uses it most: up to ``count``
+iterations that stop once nothing is left to do, a ``while_loop`` forwards and a
+reverse-differentiable ``fori_loop`` of conditionals when differentiated.
 """
 
 from __future__ import annotations
@@ -221,3 +226,28 @@ def forward_only(fast, full):
         return f
 
     return _forwarding(fast, wrap)
+
+
+def until(count: int, step, carry, running, early: bool):
+    """Up to ``count`` iterations of ``carry = step(i, carry)``, stopping at the first
+    carry for which ``running(carry)`` is False (an iteration then changes nothing).
+
+    ``early=True``: a ``while_loop`` that stops there (a program that is not
+    differentiated: it pays for the iterations that run, not for ``count``).
+    ``early=False``: a ``fori_loop`` of ``count`` iterations, each a ``cond`` that
+    skips ``step`` once the carry has stopped running, which reverse mode can
+    differentiate. Both give the same values; callers pick them through
+    :func:`forward_only`, which needs the loop's inputs as arguments.
+    """
+    if early:
+        def body(c):
+            i, x = c
+            return i + 1, step(i, x)
+
+        return jax.lax.while_loop(lambda c: (c[0] < count) & running(c[1]), body,
+                                  (jnp.int32(0), carry))[1]
+
+    def iteration(i, x):
+        return jax.lax.cond(running(x), lambda y: step(i, y), lambda y: y, x)
+
+    return jax.lax.fori_loop(0, count, iteration, carry)

@@ -168,11 +168,12 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     pages of 141) holds candidates in several pages of the buffer at the start and
     in one by the end. The rollout, its event counts and its forward-mode
     derivative in e (whole buffer when differentiated) equal those of the same step
-    without pages (PAGE_FROM above the buffer), bit for bit. With Brownian flights
-    (each pair's bridge draw read from its page) the event counts are equal and the
-    state to rounding: XLA:CPU fuses the flight's arithmetic inside the paged loops
-    differently, and a few values differ in the last bit (1 of 96 positions by
-    1 ulp in this run)."""
+    without pages (PAGE_FROM above the buffer): the event counts exactly, the state
+    and the tallies to rounding, deterministic or Brownian (each pair's bridge draw
+    read from its page). The two are different XLA programs, and XLA:CPU fuses the
+    same arithmetic differently in them, so a few values differ in the last bit
+    (2 of 96 positions by 1 ulp here; which ones, if any, changes with the
+    program around the step)."""
     from jaxcoh import events, scenarios
     from jaxcoh.step import make_counts
 
@@ -202,10 +203,9 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     assert int(tot1.pair_collisions) > 0 and int(tot1.merges) > 0
     for f in ("pair_collisions", "wall_collisions", "pair_resting", "merges", "status"):
         assert int(getattr(tot1, f)) == int(getattr(tot0, f)), f
-    same = np.testing.assert_array_equal
-    if brownian:
-        def same(a, b, name=""):
-            np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=name)
+
+    def same(a, b, name=""):
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=name)
     for f in ("position", "velocity", "spin", "radius", "alive", "n_primary"):
         same(np.asarray(getattr(s1, f)), np.asarray(getattr(s0, f)), f)
     for f in ("merges_soft", "cohesive_impulse", "wall_impulse"):
