@@ -333,3 +333,44 @@ def test_forward_only_in_a_scan_gives_full_the_inputs_fast_does_not_read():
     out, t = jax.jvp(lambda x: loop(x, y), (x,), (1.0,))
     np.testing.assert_allclose([out, t], [x * 8.0, 2.25**3], rtol=1e-15)
     np.testing.assert_allclose(jax.grad(loop)(x, y), 2.25**3, rtol=1e-15)
+
+
+# ------------------------------------------------------------------------ until
+def _halving(early, count=10):
+    """x halves (the step count grows, the step index is kept) while x > 1: from 20,
+    five steps (20 -> 10 -> 5 -> 2.5 -> 1.25 -> 0.625), at most ``count``."""
+    def step(i, c):
+        x, n, last = c
+        return x / 2.0, n + 1, jnp.asarray(i).astype(last.dtype)
+
+    def run(x):
+        return tangents.until(count, step, (x, jnp.int32(0), jnp.int32(-1)),
+                              lambda c: c[0] > 1.0, early)
+
+    return run
+
+
+def test_until_stops_at_the_first_quiet_carry_both_ways():
+    """The while_loop (early) and the fori_loop of conds give the same carry: five
+    halvings from 20 (the fifth from 1.25, the first carry not above 1, is the last
+    that runs), the step index of the last one, and nothing past ``count``."""
+    for early in (True, False):
+        x, n, last = jax.jit(_halving(early))(jnp.asarray(20.0))
+        assert (float(x), int(n), int(last)) == (0.625, 5, 4), early
+        x, n, last = jax.jit(_halving(early, count=3))(jnp.asarray(20.0))
+        assert (float(x), int(n), int(last)) == (2.5, 3, 2), early
+
+
+def test_until_early_runs_only_the_iterations_it_needs():
+    """Forwards, the early loop is a while_loop whose trip count follows the data
+    (no cond per skipped iteration), and the full one differentiates in reverse
+    mode: d x_end / d x0 = 2^-5 at x0 = 20."""
+    early = jax.make_jaxpr(_halving(True))(20.0)
+    full = jax.make_jaxpr(_halving(False))(20.0)
+    prims = [e.primitive.name for e in early.jaxpr.eqns]
+    assert prims == ["while"] and "cond[" not in str(early)
+    assert "cond[" in str(full)
+    run = tangents.forward_only(_halving(True), _halving(False))
+    g = jax.grad(lambda x: run(x)[0])(20.0)
+    assert float(g) == 2.0**-5
+    assert float(jax.jit(lambda x: run(x)[0])(20.0)) == 0.625
