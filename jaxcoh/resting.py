@@ -149,9 +149,9 @@ def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
     collision rounds and the projection do forwards, :func:`jaxcoh.tangents.until`)
     runs the same sweeps, but XLA:CPU fuses them differently and some results
     differ in the last bit; a pile that chatters (test_pile_at_rest_has_no_chatter)
-    amplifies that, and test_pile_settles_and_stays's pile then moved 1.06e-3 r in
-    1e4 steps instead of 4.5e-4 r, beyond its bound of 1e-3 r. So it is not used
-    here.
+    amplifies that, and test_pile_settles_and_stays's pile then ended 1.06e-3 r
+    from where it settled after 1e4 steps instead of 2.3e-4 r, beyond its bound of
+    1e-3 r. So it is not used here.
     """
     pi, pj = pairs.i, pairs.j
     n_slots = q.shape[0]
