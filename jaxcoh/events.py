@@ -388,10 +388,11 @@ def rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near
            tally: Tally):
     """:func:`run_rounds` whose pair work follows the candidate count, not the buffer.
 
-    A program that is not differentiated runs the pair part of each round on the
-    pages of the candidate buffer that hold candidates (:func:`page_size`; the set
-    is compacted, so those are the first pages), with the same results as on the
-    whole buffer; differentiated, the rounds run on the whole buffer
+    A program that is not differentiated ends the loop of rounds at the first quiet
+    one and runs the pair part of each round on the pages of the candidate buffer
+    that hold candidates (:func:`page_size`; the set is compacted, so those are the
+    first pages), with the same events as on the whole buffer; differentiated, the
+    rounds run on the whole buffer, the remaining ones skipped by conditionals
     (:func:`jaxcoh.tangents.forward_only`), so a gradient holds one derivative of
     the rounds, as without pages."""
     args = (b, tally, params, cand, ub, t_abs, near)

@@ -236,8 +236,9 @@ def until(count: int, step, carry, running, early: bool):
     differentiated: it pays for the iterations that run, not for ``count``).
     ``early=False``: a ``fori_loop`` of ``count`` iterations, each a ``cond`` that
     skips ``step`` once the carry has stopped running, which reverse mode can
-    differentiate. Both give the same values; callers pick them through
-    :func:`forward_only`, which needs the loop's inputs as arguments.
+    differentiate. Both run the same iterations (XLA may round the two programs
+    differently in the last bit); callers pick them through :func:`forward_only`,
+    which needs the loop's inputs as arguments.
     """
     if early:
         def body(c):
