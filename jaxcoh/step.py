@@ -91,8 +91,10 @@ class StepInfo:
         for f in dataclasses.fields(self):
             a, b = getattr(self, f.name), getattr(info, f.name)
             how = f.metadata["accumulate"]
-            # numpy's on host arrays (the drivers' totals), jnp's on traced ones.
-            maximum = np.maximum if isinstance(a, np.ndarray) else jnp.maximum
+            # jnp's on device or traced arrays, numpy's on host values (the drivers'
+            # totals: arrays and the numpy scalars their sums become).
+            maximum = (jnp.maximum if isinstance(a, jax.Array) or isinstance(b, jax.Array)
+                       else np.maximum)
             out[f.name] = a | b if how == OR else (maximum(a, b) if how == MAX
                                                    else a + b)
         return StepInfo(**out)

@@ -143,6 +143,22 @@ def test_second_run_with_an_equal_config_compiles_nothing(record_compiles):
     assert compiles == []
 
 
+def test_a_run_compiles_nothing_after_its_first_chunk(record_compiles):
+    """After the first chunk (which compiles the chunk), a run compiles nothing: the
+    drivers add up the chunks' totals on the host. Eager jnp arithmetic there
+    compiled a small program per field and dtype the first time, in the second
+    chunk (0.3 s of the demo's), and again on the numpy scalars the sums become."""
+    jax.clear_caches()  # no eager program left compiled by an earlier test
+    st = jc.init_state(CFG, P, SPREAD, R, velocity=np.full((8, 2), 0.1))
+    marks = []
+    with record_compiles() as compiles:
+        res = jc.simulate.run(CFG, P, st, 40, chunk_steps=10, record_every=5,
+                              progress=lambda _: marks.append(len(compiles)))
+    assert len(marks) == 4 and marks[0] >= 1  # the first chunk compiled
+    assert compiles[marks[0]:] == []
+    assert res.steps == 40
+
+
 def test_ensemble_recovers_as_run_does_with_the_same_progress(record_compiles):
     """simulate.run and ensemble.run share one chunk loop (jaxcoh.driver): both size
     the automatic candidate buffer from the initial state; a contact overflow in the

@@ -171,9 +171,9 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     without pages (PAGE_FROM above the buffer): the event counts exactly, the state
     and the tallies to rounding, deterministic or Brownian (each pair's bridge draw
     read from its page). The two are different XLA programs, and XLA:CPU fuses the
-    same arithmetic differently in them, so a few values differ in the last bit
-    (2 of 96 positions by 1 ulp here; which ones, if any, changes with the
-    program around the step)."""
+    same arithmetic differently in them, so a few values differ in the last bits
+    (2-4 of the 96 positions by 1-2 ulp in the runs tried; which ones, if any,
+    changes with the program around the step)."""
     from jaxcoh import events, scenarios
     from jaxcoh.step import make_counts
 
