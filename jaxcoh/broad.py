@@ -46,17 +46,96 @@ def first_true(mask, size: int):
     """Indices of the first ``size`` True entries of ``mask`` (1-D), in order, padded
     with 0; and their count (all of them, which may exceed ``size``).
 
-    ``jnp.nonzero(mask, size=size)`` does the same with a scatter over the whole
-    mask; a running count and a binary search for each of the ``size`` slots is
-    1.4-2x faster on XLA:CPU (a 32808-entry mask: 368 -> 177 us for 64 slots,
-    475 -> 297 us for 2388; benchmarks/README.md) and parallel on a GPU. The search
-    is a loop on the CPU (:data:`SEARCH_CPU`) and unrolled elsewhere
-    (:data:`SEARCH_OTHER`).
+    Each slot's entry is found by a binary search in the mask's running count
+    (:func:`search`; ``jnp.nonzero(mask, size=size)`` does the same with a scatter
+    over the whole mask, 1.4-2x slower on XLA:CPU and serial on a GPU). The mask is
+    read in blocks of :data:`BLOCK` entries (:func:`running_count`). While a mask
+    of at least :data:`FEW_FROM` entries holds at most :data:`PAGE` True entries (a
+    settled powder's few candidates in a list of thousands of pairs), the search
+    is among the blocks' running count, then within each slot's block
+    (:func:`_few`): the running count of every entry is not needed.
     """
-    cs = jnp.cumsum(mask, dtype=jnp.int32)
-    count = cs[-1] if mask.shape[0] else jnp.zeros((), jnp.int32)
-    sel = search(cs, jnp.arange(1, size + 1, dtype=jnp.int32))
-    return jnp.where(sel < mask.shape[0], sel, 0), count
+    n = mask.shape[0]
+    if n == 0:
+        return jnp.zeros((size,), jnp.int32), jnp.zeros((), jnp.int32)
+    if n < FEW_FROM or n >= 2**24:
+        cs = running_count(mask)
+        sel = search(cs, jnp.arange(1, size + 1, dtype=jnp.int32))
+        return jnp.where(sel < n, sel, 0), cs[-1]
+    blocks = _blocks(mask)
+    total = jnp.sum(blocks, axis=1, dtype=jnp.int32)
+    before = running_count(total) - total
+    count = before[-1] + total[-1]
+    page = min(size, PAGE)
+
+    def few(_):
+        q = jnp.arange(1, page + 1, dtype=jnp.int32)
+        r = jnp.minimum(search(before + total, q), blocks.shape[0] - 1)
+        within = jnp.cumsum(blocks[r], axis=1, dtype=jnp.int32)
+        col = jnp.sum(within < (q - before[r])[:, None], axis=1, dtype=jnp.int32)
+        sel = jnp.where(q <= count, r * BLOCK + col, 0)
+        return jnp.concatenate([sel, jnp.zeros((size - page,), jnp.int32)])
+
+    def many(_):
+        cs = (before[:, None] + _within(blocks)).reshape(-1)[:n]
+        sel = search(cs, jnp.arange(1, size + 1, dtype=jnp.int32))
+        return jnp.where(sel < n, sel, 0)
+
+    return jax.lax.cond(count <= page, few, many, None), count
+
+
+#: Entries of a block of :func:`first_true` and :func:`running_count`.
+BLOCK = 16
+#: :func:`first_true` searches the blocks first from masks of this many entries.
+FEW_FROM = 4096
+#: ... and fills this many slots so while the mask holds at most as many.
+PAGE = 64
+
+
+def _blocks(m):
+    """The mask ``m`` as rows of :data:`BLOCK` entries (padded with False)."""
+    rows = -(-m.shape[0] // BLOCK)
+    return jnp.concatenate([m, jnp.zeros((rows * BLOCK - m.shape[0],), m.dtype)]
+                           ).reshape(rows, BLOCK)
+
+
+def _within(blocks):
+    """Running count within each block (:data:`WITHIN_CPU` on XLA:CPU)."""
+    def product(b):
+        ones = jnp.triu(jnp.ones((BLOCK, BLOCK), jnp.float32))
+        return jnp.dot(b.astype(jnp.float32), ones,
+                       precision=jax.lax.Precision.HIGHEST).astype(jnp.int32)
+
+    def cumsum(b):
+        return jnp.cumsum(b, axis=1, dtype=jnp.int32)
+
+    return jax.lax.platform_dependent(
+        blocks, cpu=product if WITHIN_CPU == "product" else cumsum, default=cumsum)
+
+
+#: How :func:`_within` counts on XLA:CPU: ``"product"``, a product with a triangular
+#: matrix of ones (float32, exact: the sums are at most :data:`BLOCK`), or
+#: ``"cumsum"`` (``jnp.cumsum``, as on other backends).
+WITHIN_CPU = "product"
+
+
+def running_count(mask):
+    """``jnp.cumsum(mask, dtype=int32)`` of a 1-D mask (or of small counts).
+
+    Block by block (:data:`BLOCK`): the running count within each block
+    (:func:`_within`), plus the blocks' totals counted the same way, one level up.
+    XLA:CPU's own cumulative sum (a cascade of ``reduce_window``) is 2.8x slower
+    (a 32809-entry mask: 231 -> 83 us; benchmarks/README.md). Beyond 2**24 entries
+    (the float32 products would no longer be exact), ``jnp.cumsum``.
+    """
+    n = mask.shape[0]
+    if n <= BLOCK or n >= 2**24:
+        return jnp.cumsum(mask, dtype=jnp.int32)
+    blocks = _blocks(mask)
+    within = _within(blocks)
+    total = within[:, -1]
+    before = running_count(total) - total
+    return (before[:, None] + within).reshape(-1)[:n]
 
 
 def search(cs, queries):
@@ -116,17 +195,24 @@ def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
     the list (index = capacity) never qualify.
     """
     n = x.shape[0]
-    pad = jnp.full((1,), n, idx.dtype)  # never empty
-    ii = jnp.concatenate([idx[0], pad])
-    jj = jnp.concatenate([idx[1], pad])
-    listed = (ii < n) & (jj < n)
-    ii = jnp.where(listed, ii, 0)
-    jj = jnp.where(listed, jj, 0)
-    xs = jax.lax.stop_gradient(x)
-    gap = contact.safe_norm(xs[jj] - xs[ii]) - radius[ii] - radius[jj]
-    near = listed & alive[ii] & alive[jj] & (
-        gap <= travel[ii] + travel[jj] + TOUCH_SLACK * radius[ii])
-    return compact(near, ii.astype(jnp.int32), jj.astype(jnp.int32), size)
+    # One row per slot, gathered twice per entry: position, radius, and the travel
+    # (-inf for a dead slot and for the padding row n, so that neither qualifies).
+    # Two row gathers instead of ten scalar ones: the settled demo's pass over its
+    # 32808-entry list 158-177 -> 85-143 us (benchmarks/README.md).
+    table = jax.lax.stop_gradient(jnp.concatenate(
+        [x, radius[:, None], jnp.where(alive, travel, -jnp.inf)[:, None]], axis=1))
+    table = jnp.concatenate([table, jnp.zeros((1,) + table.shape[1:], table.dtype)
+                             .at[0, -1].set(-jnp.inf)])
+    pad = jnp.full((1,), n, jnp.int32)  # never empty
+    ii = jnp.concatenate([jnp.minimum(idx[0], n).astype(jnp.int32), pad])
+    jj = jnp.concatenate([jnp.minimum(idx[1], n).astype(jnp.int32), pad])
+    a, b = table[ii], table[jj]
+    gap = contact.safe_norm(b[:, :-2] - a[:, :-2]) - a[:, -2] - b[:, -2]
+    near = gap <= a[:, -1] + b[:, -1] + TOUCH_SLACK * a[:, -2]
+    out = compact(near, ii, jj, size)
+    # Slots past the count hold the list's first entry, (0, 0) if it is padding.
+    return dataclasses.replace(out, i=jnp.where(out.i < n, out.i, 0),
+                               j=jnp.where(out.j < n, out.j, 0))
 
 
 def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:

@@ -245,7 +245,7 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
         b, tally = args
         # The accepted events, compacted page by page (the q-th accepted candidate
         # is the first with a running count of q): the response runs on them alone.
-        running = jnp.cumsum(acc_pair, dtype=jnp.int32)
+        running = broad.running_count(acc_pair)
         _, b, tally, soft = jax.lax.while_loop(
             lambda c: c[0] * page < n_pair, functools.partial(apply_page, running),
             (jnp.int32(0), b, tally, jnp.zeros((size,), b.x.dtype)))

@@ -232,8 +232,12 @@ def test_run_shrinks_automatic_buffers_once_the_need_falls(monkeypatch):
     """A fast start that relaxes (48 bodies at 0.5 m/s rms, drag-dominated): run
     sizes the candidate buffer from the start (every pair, 1128); the need then
     falls below an eighth, and run fits the buffer to it once (SHRINK_PAYBACK = 0:
-    whenever oversized). The result equals, bit for bit, a run that keeps the
-    start's buffer (set by hand, so never shrunk)."""
+    whenever oversized). The result equals a run that keeps the start's buffer (set
+    by hand, so never shrunk): the event counts exactly, the state and the frames
+    to rounding (1e-12 of each field's largest value). The two are different XLA
+    programs (buffers of 1128 and 64 slots), which XLA:CPU fuses differently: a
+    position has come out 1 ulp apart, where a dropped or doubled pair would move
+    bodies by far more and change the counts."""
     from jaxcoh import driver, scenarios
 
     case = scenarios.load_case("demo").override(particles=dict(n=48, velocity_rms=0.5))
@@ -247,11 +251,20 @@ def test_run_shrinks_automatic_buffers_once_the_need_falls(monkeypatch):
     ref = jc.simulate.run(start, p, st, 400, chunk_steps=100, record_every=50)
     assert ref.config.pair_capacity == start.pair_capacity
     assert int(ref.totals.pair_collisions) > 0 and int(ref.totals.merges) > 0
+    for f in ("pair_collisions", "wall_collisions", "pair_resting", "merges"):
+        assert int(getattr(res.totals, f)) == int(getattr(ref.totals, f)), f
+
+    def same(a, b, name):
+        a, b = np.asarray(a), np.asarray(b)
+        if not np.issubdtype(b.dtype, np.floating):
+            np.testing.assert_array_equal(a, b, name)
+            return
+        scale = float(np.max(np.abs(b))) if b.size else 0.0
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * scale, err_msg=name)
     for f in ("position", "velocity", "spin", "radius", "alive"):
-        np.testing.assert_array_equal(np.asarray(getattr(res.state, f)),
-                                      np.asarray(getattr(ref.state, f)), f)
+        same(getattr(res.state, f), getattr(ref.state, f), f)
     for key in ref.frames:
-        np.testing.assert_array_equal(res.frames[key], ref.frames[key], key)
+        same(res.frames[key], ref.frames[key], key)
 
 
 def test_one_regrowth_rule():

@@ -139,19 +139,30 @@ def test_all_pairs_list_holds_every_pair_wherever_the_bodies_go():
     assert nb.listed_pairs(lst1) == every and int(info.status) == 0
 
 
-@pytest.mark.parametrize("method", ["scan", "scan_unrolled"])
-def test_compaction_keeps_the_first_true_entries_in_order(method, monkeypatch):
+@pytest.mark.parametrize("method,within", [("scan", "product"),
+                                           ("scan_unrolled", "cumsum")])
+def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkeypatch):
     """broad.first_true against NumPy's flatnonzero: the first ``size`` True
     entries in order, padded with 0, and the full count (above ``size`` when the
-    buffer is short), for sparse, dense, empty and all-True masks; with the CPU's
-    search and with the other backends' (run here on the CPU)."""
+    buffer is short), for sparse, dense, empty and all-True masks, short ones and
+    ones long enough for the search among blocks (FEW_FROM), with a few True
+    entries (at most PAGE: one page) or more; with the CPU's search and running
+    count and with the other backends' (run here on the CPU). broad.running_count
+    equals NumPy's cumsum."""
     from jaxcoh import broad
 
     monkeypatch.setattr(broad, "SEARCH_CPU", method)
+    monkeypatch.setattr(broad, "WITHIN_CPU", within)
     rng = np.random.default_rng(3)
     f = jax.jit(broad.first_true, static_argnums=1)
-    for m, p_true in ((1, 1.0), (7, 0.0), (500, 0.02), (500, 0.5), (4000, 0.999)):
+    cum = jax.jit(broad.running_count)
+    big = broad.FEW_FROM + 37
+    for m, p_true in ((1, 1.0), (7, 0.0), (500, 0.02), (500, 0.5), (4000, 0.999),
+                      (big, 0.0), (big, 3 / big), (big, broad.PAGE / big),
+                      (big, 0.05), (big, 1.0)):
         mask = rng.random(m) < p_true
+        np.testing.assert_array_equal(np.asarray(cum(jnp.asarray(mask))),
+                                      np.cumsum(mask))
         want = np.flatnonzero(mask)
         for size in (1, 8, 64, 600):
             sel, count = f(jnp.asarray(mask), size)
@@ -173,7 +184,9 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     read from its page). The two are different XLA programs, and XLA:CPU fuses the
     same arithmetic differently in them, so a few values differ in the last bits
     (2-4 of the 96 positions by 1-2 ulp in the runs tried; which ones, if any,
-    changes with the program around the step)."""
+    changes with the program around the step; once, a velocity that cancels to 0.0
+    in one came out 1.1e-19 m/s in the other, so each field is compared to 1e-12 of
+    its own largest value as well)."""
     from jaxcoh import events, scenarios
     from jaxcoh.step import make_counts
 
@@ -205,7 +218,10 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
         assert int(getattr(tot1, f)) == int(getattr(tot0, f)), f
 
     def same(a, b, name=""):
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=0, err_msg=name)
+        # To rounding of the field's own scale: a value that cancels to 0 in one
+        # program can be 1e-19 m/s in the other (velocities of 1e-3 m/s).
+        scale = float(np.max(np.abs(b))) if np.size(b) else 0.0
+        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * scale, err_msg=name)
     for f in ("position", "velocity", "spin", "radius", "alive", "n_primary"):
         same(np.asarray(getattr(s1, f)), np.asarray(getattr(s0, f)), f)
     for f in ("merges_soft", "cohesive_impulse", "wall_impulse"):
