@@ -217,8 +217,23 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
 
     t0 = jnp.full((size,), INF, b.x.dtype)
     _, t_pair = jax.lax.while_loop(lambda c: c[0] < used, times, (jnp.int32(0), t0))
-    acc_pair, pmin = schedule.accept(n, cand.i, cand.j, t_pair, t_wall)
-    owner = schedule.owners(n, cand.i, cand.j, acc_pair)
+
+    def schedule_on(k: int):
+        """The schedule on the first ``k`` slots (the slots past them hold no
+        event: inf), as on the whole buffer: the accepted events and each body's
+        row in the whole buffer's concat(i side, j side)."""
+        def on(_):
+            pi, pj = cand.i[:k], cand.j[:k]
+            acc, pmin = schedule.accept(n, pi, pj, t_pair[:k], t_wall)
+            own = schedule.owners(n, pi, pj, acc)
+            own = jnp.where(own >= k, own - k + size, own)
+            return jnp.concatenate([acc, jnp.zeros((size - k,), bool)]), pmin, own
+        return on
+
+    # A settled run's candidates fit in the first page: its scatters then cost an
+    # eighth (the settled demo: ~20 % of the rounds' time).
+    acc_pair, pmin, owner = jax.lax.cond(used <= 1, schedule_on(page),
+                                         schedule_on(size), None)
     n_pair = _count(acc_pair)
 
     local = jnp.arange(page, dtype=jnp.int32)
