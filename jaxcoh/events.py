@@ -202,6 +202,9 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
     used = (jnp.minimum(cand.count, size) + page - 1) // page
 
     def sl(a, p):
+        # The last page of a buffer that is not a whole number of pages starts
+        # earlier (lax.dynamic_slice clamps its start into the buffer): it overlaps
+        # the page before it, whose times it computes again, the same.
         return jax.lax.dynamic_slice_in_dim(a, p * page, page)
 
     def pairs_of(p):
@@ -418,16 +421,6 @@ def rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near
                           tally)
 
     def fast(b, tally, params, cand, ub, t_abs, near):
-        pad = 8 * page - cand.size if page else 0  # the last page is whole
-
-        def ext(a, fill):
-            return jnp.concatenate([a, jnp.full((pad,) + a.shape[1:], fill, a.dtype)])
-
-        if pad:
-            cand = broad.Pairs(i=ext(cand.i, 0), j=ext(cand.j, 0),
-                               valid=ext(cand.valid, False), count=cand.count)
-            ub = None if ub is None else ext(ub, 1.0)
-            near = (ext(near[0], False), near[1])
         return run_rounds(config, law, wall_law, params, path, b, cand, ub, t_abs, near,
                           tally, page, early=True)
 

@@ -175,26 +175,31 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
 
 @pytest.mark.parametrize("brownian", [False, True])
 def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
-    """A fast start that settles (48 bodies at 0.5 m/s rms, every pair a slot: 1128,
-    pages of 141) holds candidates in several pages of the buffer at the start and
-    in one by the end. The rollout, its event counts and its forward-mode
-    derivative in e (whole buffer when differentiated) equal those of the same step
-    without pages (PAGE_FROM above the buffer): the event counts exactly, the state
-    and the tallies to rounding, deterministic or Brownian (each pair's bridge draw
-    read from its page). The two are different XLA programs, and XLA:CPU fuses the
-    same arithmetic differently in them, so a few values differ in the last bits
-    (2-4 of the 96 positions by 1-2 ulp in the runs tried; which ones, if any,
-    changes with the program around the step; once, a velocity that cancels to 0.0
-    in one came out 1.1e-19 m/s in the other, so each field is compared to 1e-12 of
-    its own largest value as well)."""
+    """A fast start that settles (48 bodies at 0.5 m/s rms, every pair a slot: 1128, pages
+    of 141; Brownian, at 1 m/s rms, 1100 slots, pages of 138, all 8 of them used at the
+    start, the last one starting 4 slots early so that it overlaps the one before it: a
+    round that skipped that page fails here) holds candidates in several pages of the
+    buffer at the start and in one by the end. The rollout, its event counts and its
+    forward-mode derivative in e (whole buffer when differentiated) equal those of the
+    same step without pages (PAGE_FROM above the buffer): the event counts exactly, the
+    state and the tallies to rounding, deterministic or Brownian (each pair's bridge
+    draw read from its page). The two are different XLA programs, and XLA:CPU fuses the
+    same arithmetic differently in them, so a few values differ in the last bits (2-4 of
+    the 96 positions by 1-2 ulp in the runs tried; which ones, if any, changes with the
+    program around the step; once, a velocity that cancels to 0.0 in one came out
+    1.1e-19 m/s in the other, so each field is compared to 1e-12 of its own largest
+    value as well)."""
     from jaxcoh import events, scenarios
     from jaxcoh.step import make_counts
 
-    case = scenarios.load_case("demo").override(particles=dict(n=48, velocity_rms=0.5))
+    case = scenarios.load_case("demo").override(
+        particles=dict(n=48, velocity_rms=1.0 if brownian else 0.5))
     cfg, p, st = scenarios.build(case)
-    cfg = cfg.replace(pair_capacity=48 * 47 // 2, brownian=brownian)
+    cfg = cfg.replace(pair_capacity=1100 if brownian else 48 * 47 // 2,
+                      brownian=brownian)
     lst = jc.allocate(cfg, st)
-    assert events.page_size(cfg.pairs) == 141
+    page = events.page_size(cfg.pairs)
+    assert page == (138 if brownian else 141)
 
     def run(page_from):
         monkeypatch.setattr(events, "PAGE_FROM", page_from)
@@ -212,7 +217,8 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     s1, tot1, ke1, d1 = run(events.PAGE_FROM)
     s0, tot0, ke0, d0 = run(10**9)
     counts = jax.jit(lambda s: make_counts(cfg)(p, s, lst)[0])
-    assert int(counts(st)) > 3 * 141 and int(counts(s1)) <= 141, (counts(st), counts(s1))
+    assert int(counts(st)) > (7 if brownian else 3) * page, counts(st)
+    assert int(counts(st)) <= cfg.pairs and int(counts(s1)) <= page, counts(s1)
     assert int(tot1.pair_collisions) > 0 and int(tot1.merges) > 0
     for f in ("pair_collisions", "wall_collisions", "pair_resting", "merges", "status"):
         assert int(getattr(tot1, f)) == int(getattr(tot0, f)), f
