@@ -52,8 +52,10 @@ def first_true(mask, size: int):
     read in blocks of :data:`BLOCK` entries (:func:`running_count`). While a mask
     of at least :data:`FEW_FROM` entries holds at most :data:`PAGE` True entries (a
     settled powder's few candidates in a list of thousands of pairs), the search
-    is among the blocks' running count, then within each slot's block
-    (:func:`_few`): the running count of every entry is not needed.
+    is among the blocks' running count, then within each slot's block: the
+    running count of every entry is not needed. The settled demo's candidate pass
+    (32809 entries, 2388 slots, 2 candidates) 207 -> 102 us, its touching sets
+    (2388 entries, 32 slots) 41-53 -> 25-27 us (benchmarks/README.md).
     """
     n = mask.shape[0]
     if n == 0:
@@ -88,7 +90,7 @@ def first_true(mask, size: int):
 BLOCK = 16
 #: :func:`first_true` searches the blocks first from masks of this many entries.
 FEW_FROM = 4096
-#: ... and fills this many slots so while the mask holds at most as many.
+#: ... and fills this many slots that way while the mask holds at most as many.
 PAGE = 64
 
 
@@ -114,8 +116,9 @@ def _within(blocks):
 
 
 #: How :func:`_within` counts on XLA:CPU: ``"product"``, a product with a triangular
-#: matrix of ones (float32, exact: the sums are at most :data:`BLOCK`), or
-#: ``"cumsum"`` (``jnp.cumsum``, as on other backends).
+#: matrix of ones (float32, exact: every sum is an integer below 2**24, the size
+#: :func:`running_count` stays under), or ``"cumsum"`` (``jnp.cumsum``, as on other
+#: backends).
 WITHIN_CPU = "product"
 
 
