@@ -219,12 +219,26 @@ def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
 
 
 def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
-    """Candidates whose gap is at most ``slack`` (per candidate, m), compacted.
+    """Candidates whose gap is at most ``slack`` (m), compacted.
 
-    The resting-contact solvers and the overlap projection run on this set.
+    ``slack(pairs)`` gives each pair's slack (or ``slack`` is that array for all of
+    ``cand``). The resting-contact solvers and the overlap projection run on this
+    set. While the candidates fit in the first :data:`PAGE` slots of a larger
+    buffer (they are compacted: a settled run's few), only those slots are tested,
+    with the same result.
     """
-    xs = jax.lax.stop_gradient(x)
-    pi, pj = cand.i, cand.j
-    gap = contact.safe_norm(xs[pj] - xs[pi]) - radius[pi] - radius[pj]
-    ok = cand.valid & alive[pi] & alive[pj] & (gap <= slack)
-    return compact(ok, pi, pj, size)
+    def on(k: int):
+        def test(_):
+            c = cand if k == cand.size else Pairs(
+                i=cand.i[:k], j=cand.j[:k], valid=cand.valid[:k], count=cand.count)
+            s = slack(c) if callable(slack) else slack[:k]
+            xs = jax.lax.stop_gradient(x)
+            pi, pj = c.i, c.j
+            gap = contact.safe_norm(xs[pj] - xs[pi]) - radius[pi] - radius[pj]
+            ok = c.valid & alive[pi] & alive[pj] & (gap <= s)
+            return compact(ok, pi, pj, size)
+        return test
+
+    if cand.size <= 2 * PAGE:
+        return on(cand.size)(None)
+    return jax.lax.cond(cand.count <= PAGE, on(PAGE), on(cand.size), None)

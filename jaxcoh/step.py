@@ -144,9 +144,8 @@ def make_counts(config: Config):
         nbrs = nbrs.update(state.position, broad.list_reach(b.radius, b.alive, travel))
         cand = broad.candidates(nbrs.idx, b.x, b.radius, b.alive, travel,
                                 max(config.pairs, min(n_all, nbrs.idx.shape[1] + 1)))
-        slack = resting.end_slack(b.radius, b.v_rest, cand, config.overlap_tolerance,
-                                  config.dt)
-        touch = broad.touching(cand, b.x, b.radius, b.alive, slack, cand.size)
+        touch = broad.touching(cand, b.x, b.radius, b.alive, lambda c: resting.end_slack(
+            b.radius, b.v_rest, c, config.overlap_tolerance, config.dt), cand.size)
         return cand.count, touch.count
 
     return counts
@@ -181,7 +180,7 @@ def make_step(config: Config):
         # Resting contacts at the step start (touching pairs only).
         start_set = broad.touching(
             cand, b.x, b.radius, b.alive,
-            2.0 * jnp.maximum(tol, 1e-9) * (b.radius[cand.i] + b.radius[cand.j]),
+            lambda c: 2.0 * jnp.maximum(tol, 1e-9) * (b.radius[c.i] + b.radius[c.j]),
             config.contacts)
         a_scale = b.v_rest / (config.rest_factor * dt) if config.rest_factor else \
             jnp.zeros_like(b.v_rest)
@@ -200,9 +199,9 @@ def make_step(config: Config):
         xf = jnp.where(b.alive[:, None], xf, b.x)
         vf = jnp.where(b.alive[:, None], vf, 0.0)
         outside = b.alive[:, None] & ((xf < 0) | (xf > bx))
-        end_set = broad.touching(cand, xf, b.radius, b.alive,
-                                 resting.end_slack(b.radius, b.v_rest, cand, tol, dt),
-                                 config.contacts)
+        end_set = broad.touching(
+            cand, xf, b.radius, b.alive,
+            lambda c: resting.end_slack(b.radius, b.v_rest, c, tol, dt), config.contacts)
         xf, n_over, max_over = resting.project(xf, b.radius, b.mass, b.alive, end_set,
                                                tol, bx, sweeps)
         vf, j_wall_r, j_pair_r = resting.rest(xf, vf, b.radius, b.mass, b.alive,

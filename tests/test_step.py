@@ -173,6 +173,45 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
             assert np.all(got[k:] == 0)
 
 
+@pytest.mark.parametrize("count", [5, 64, 65, 240])
+def test_touching_set_is_every_close_candidate_in_order(count):
+    """broad.touching against NumPy: the valid candidates (the first ``count`` of a
+    300-slot buffer) of two live bodies whose gap is at most the slack, in buffer
+    order, padded with 0, and their full count (over a short buffer too). With at
+    most PAGE candidates only the buffer's first PAGE slots are tested (5, 64), else
+    the whole buffer (65, 240): both give NumPy's set. The slack is given per pair
+    (a function of the tested pairs) or as an array for the whole buffer."""
+    from jaxcoh import broad
+
+    rng = np.random.default_rng(7)
+    n, size = 40, 300
+    x = rng.random((n, 2)) * 1e-4
+    r = rng.uniform(2e-6, 6e-6, n)
+    alive = rng.random(n) < 0.9
+    i = rng.integers(0, n, size)
+    j = (i + rng.integers(1, n, size)) % n
+    valid = np.arange(size) < count
+    cand = broad.Pairs(i=jnp.asarray(i, jnp.int32), j=jnp.asarray(j, jnp.int32),
+                       valid=jnp.asarray(valid), count=jnp.asarray(count, jnp.int32))
+    gap = np.linalg.norm(x[j] - x[i], axis=1) - r[i] - r[j]
+    slack = np.quantile(gap[:count], 0.75) + 1e-3 * (r[i] + r[j])
+    alive[[i[0], j[0], i[count - 1], j[count - 1]]] = True  # the first and last
+    slack[[0, count - 1]] = gap[[0, count - 1]] + 1e-9       # candidates qualify
+    want = np.flatnonzero(valid & alive[i] & alive[j] & (gap <= slack))
+    assert 2 <= want.size < count
+    def per_pair(c):  # the tested pairs are the buffer's first slots
+        return jnp.asarray(slack)[:c.i.shape[0]]
+
+    for k, sl in ((32, per_pair), (32, jnp.asarray(slack)), (2, per_pair)):
+        got = jax.jit(lambda x, al, sl=sl, k=k: broad.touching(
+            cand, x, jnp.asarray(r), al, sl, k))(jnp.asarray(x), jnp.asarray(alive))
+        assert int(got.count) == want.size
+        m = min(k, want.size)
+        np.testing.assert_array_equal(np.asarray(got.i)[:m], i[want[:m]])
+        np.testing.assert_array_equal(np.asarray(got.j)[:m], j[want[:m]])
+        np.testing.assert_array_equal(np.asarray(got.valid), np.arange(k) < want.size)
+
+
 @pytest.mark.parametrize("brownian", [False, True])
 def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     """A fast start that settles (48 bodies at 0.5 m/s rms, every pair a slot: 1128, pages
