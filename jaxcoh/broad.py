@@ -53,9 +53,10 @@ def first_true(mask, size: int):
     of at least :data:`FEW_FROM` entries holds at most :data:`PAGE` True entries (a
     settled powder's few candidates in a list of thousands of pairs), the search
     is among the blocks' running count, then within each slot's block: the
-    running count of every entry is not needed. The settled demo's candidate pass
-    (32809 entries, 2388 slots, 2 candidates) 207 -> 102 us, its touching sets
-    (2388 entries, 32 slots) 41-53 -> 25-27 us (benchmarks/README.md).
+    running count of every entry is not needed. Against the running count by
+    ``jnp.cumsum`` for every mask: the settled demo's candidate pass (32809
+    entries, 2388 slots, 2 candidates) 300 -> 102 us, its touching sets (2388
+    entries, 32 slots) 44-55 -> 27-28 us (benchmarks/README.md).
     """
     n = mask.shape[0]
     if n == 0:
