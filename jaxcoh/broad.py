@@ -61,10 +61,13 @@ def first_true(mask, size: int):
     n = mask.shape[0]
     if n == 0:
         return jnp.zeros((size,), jnp.int32), jnp.zeros((), jnp.int32)
+    def every_slot(cs):
+        sel = search(cs, jnp.arange(1, size + 1, dtype=jnp.int32))
+        return jnp.where(sel < n, sel, 0)
+
     if n < FEW_FROM or n >= 2**24:
         cs = running_count(mask)
-        sel = search(cs, jnp.arange(1, size + 1, dtype=jnp.int32))
-        return jnp.where(sel < n, sel, 0), cs[-1]
+        return every_slot(cs), cs[-1]
     blocks = _blocks(mask)
     total = jnp.sum(blocks, axis=1, dtype=jnp.int32)
     before = running_count(total) - total
@@ -80,9 +83,7 @@ def first_true(mask, size: int):
         return jnp.concatenate([sel, jnp.zeros((size - page,), jnp.int32)])
 
     def many(_):
-        cs = (before[:, None] + _within(blocks)).reshape(-1)[:n]
-        sel = search(cs, jnp.arange(1, size + 1, dtype=jnp.int32))
-        return jnp.where(sel < n, sel, 0)
+        return every_slot(_joined(before, _within(blocks), n))
 
     return jax.lax.cond(count <= page, few, many, None), count
 
@@ -100,6 +101,12 @@ def _blocks(m):
     rows = -(-m.shape[0] // BLOCK)
     return jnp.concatenate([m, jnp.zeros((rows * BLOCK - m.shape[0],), m.dtype)]
                            ).reshape(rows, BLOCK)
+
+
+def _joined(before, within, n: int):
+    """The running count of ``n`` entries from each block's count ``before`` it and
+    the running count ``within`` it."""
+    return (before[:, None] + within).reshape(-1)[:n]
 
 
 def _within(blocks):
@@ -138,8 +145,7 @@ def running_count(mask):
     blocks = _blocks(mask)
     within = _within(blocks)
     total = within[:, -1]
-    before = running_count(total) - total
-    return (before[:, None] + within).reshape(-1)[:n]
+    return _joined(running_count(total) - total, within, n)
 
 
 def search(cs, queries):

@@ -98,3 +98,16 @@ def assert_floats_are(tree, dtype):
     for leaf in jax.tree.leaves(tree):
         if jnp.issubdtype(jnp.asarray(leaf).dtype, jnp.floating):
             assert jnp.asarray(leaf).dtype == dtype, (jnp.asarray(leaf).dtype, dtype)
+
+
+def assert_same_to_rounding(got, want, name=""):
+    """``got`` equals ``want`` as two XLA programs of the same arithmetic give it:
+    floats to rtol 1e-12 and to 1e-12 of the field's largest value (a value that
+    cancels to 0 in one program can come out 1e-19 in the other), other dtypes
+    exactly."""
+    got, want = np.asarray(got), np.asarray(want)
+    if not np.issubdtype(want.dtype, np.floating):
+        np.testing.assert_array_equal(got, want, name)
+        return
+    scale = float(np.max(np.abs(want))) if want.size else 0.0
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12 * scale, err_msg=name)

@@ -10,7 +10,7 @@ import pytest
 
 import jaxcoh as jc
 from jaxcoh.errors import Status
-from tests._util import no_fluid
+from tests._util import assert_same_to_rounding, no_fluid
 
 # One set-up: 8 spheres (r = 1 cm) in a 1 m box, an explicit cutoff, 1 ms steps.
 CFG = jc.Config(dim=2, box=(1.0, 1.0), dt=1e-3, capacity=8, drag="none",
@@ -254,17 +254,10 @@ def test_run_shrinks_automatic_buffers_once_the_need_falls(monkeypatch):
     for f in ("pair_collisions", "wall_collisions", "pair_resting", "merges"):
         assert int(getattr(res.totals, f)) == int(getattr(ref.totals, f)), f
 
-    def same(a, b, name):
-        a, b = np.asarray(a), np.asarray(b)
-        if not np.issubdtype(b.dtype, np.floating):
-            np.testing.assert_array_equal(a, b, name)
-            return
-        scale = float(np.max(np.abs(b))) if b.size else 0.0
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * scale, err_msg=name)
     for f in ("position", "velocity", "spin", "radius", "alive"):
-        same(getattr(res.state, f), getattr(ref.state, f), f)
+        assert_same_to_rounding(getattr(res.state, f), getattr(ref.state, f), f)
     for key in ref.frames:
-        same(res.frames[key], ref.frames[key], key)
+        assert_same_to_rounding(res.frames[key], ref.frames[key], key)
 
 
 def test_one_regrowth_rule():

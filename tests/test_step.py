@@ -11,7 +11,7 @@ from jaxcoh import compiling, initial
 from jaxcoh import neighbors as nb
 from jaxcoh.simulate import rollout
 from jaxcoh.step import kinetic_energy, total_momentum
-from tests._util import compiled_rollout, no_fluid
+from tests._util import assert_same_to_rounding, compiled_rollout, no_fluid
 
 
 # ---------------------------------------------------------------- neighbour lists
@@ -262,11 +262,7 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     for f in ("pair_collisions", "wall_collisions", "pair_resting", "merges", "status"):
         assert int(getattr(tot1, f)) == int(getattr(tot0, f)), f
 
-    def same(a, b, name=""):
-        # To rounding of the field's own scale: a value that cancels to 0 in one
-        # program can be 1e-19 m/s in the other (velocities of 1e-3 m/s).
-        scale = float(np.max(np.abs(b))) if np.size(b) else 0.0
-        np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12 * scale, err_msg=name)
+    same = assert_same_to_rounding
     for f in ("position", "velocity", "spin", "radius", "alive", "n_primary"):
         same(np.asarray(getattr(s1, f)), np.asarray(getattr(s0, f)), f)
     for f in ("merges_soft", "cohesive_impulse", "wall_impulse"):
