@@ -154,8 +154,15 @@ def search(cs, queries):
     def method(m):
         return lambda c, q: jnp.searchsorted(c, q, side="left", method=m)
 
+    if cs.size * queries.size <= COMPARE_ALL:
+        return method("compare_all")(cs, queries)
     return jax.lax.platform_dependent(cs, queries, cpu=method(SEARCH_CPU),
                                       default=method(SEARCH_OTHER))
+
+
+#: :func:`search` compares every query with every entry (one kernel) while their
+#: product is at most this: a binary search is a loop of dependent steps, each a kernel.
+COMPARE_ALL = 2**16
 
 
 #: ``jnp.searchsorted``'s method in :func:`first_true` on XLA:CPU: the binary search
