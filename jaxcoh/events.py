@@ -171,6 +171,40 @@ def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, 
     return b, tally
 
 
+#: The fields of :class:`Bodies` that :func:`apply_walls` reads or writes.
+_WALL_FIELDS = ("x", "v", "w", "tp", "lam", "acc", "radius", "mass", "v_rest")
+
+
+def _paged_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, accept,
+                 near_wall, last, tally: Tally, page: int):
+    """:func:`apply_walls` on the accepted wall events alone while at most ``page``
+    bodies have one (gathered, responded to, scattered back); otherwise on every
+    body. The bodies without an event are left as they are either way."""
+    n = b.x.shape[0]
+    sel, count = broad.first_true(accept, page)
+
+    def few(args):
+        b, tally = args
+        valid = jnp.arange(page) < count
+        sub = b.replace(**{k: getattr(b, k)[sel] for k in _WALL_FIELDS})
+        sub_tally = tally.replace(cohesive=jnp.zeros((page,), tally.cohesive.dtype))
+        sub, sub_tally = apply_walls(config, wall_law, params, path, sub, take(rows, sel),
+                                     t_wall[sel], which[sel], accept[sel] & valid,
+                                     near_wall[sel], last, sub_tally)
+        to = jnp.where(valid, sel, n)
+        b = b.replace(**{k: getattr(b, k).at[to].set(getattr(sub, k), mode="drop")
+                         for k in ("x", "v", "w", "tp", "acc")})
+        return b, sub_tally.replace(
+            cohesive=tally.cohesive.at[to].add(sub_tally.cohesive, mode="drop"))
+
+    def every(args):
+        b, tally = args
+        return apply_walls(config, wall_law, params, path, b, rows, t_wall, which,
+                           accept, near_wall, last, tally)
+
+    return jax.lax.cond(count <= page, few, every, (b, tally))
+
+
 def pair_times(config, path, b: Bodies, ri, rj, cand, ub):
     """Absolute in-step time of impact of each candidate pair (inf for none), from
     the path rows ``ri``, ``rj`` of its two bodies."""
@@ -273,8 +307,61 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
     return b, tally, pmin, owner, n_pair
 
 
+def may_reach_wall(x, u, alpha, radius, tp, alive, box, dt):
+    """Per body: whether its path to the step end can reach a wall (host of
+    :func:`wall_times`). A body whose gap to every wall exceeds twice its largest
+    travel on its current parabola, |u| s + |alpha| s^2 / 2 with s = dt - tp, has no
+    root of that gap in the step, round-off included (the root would lie past 1.4
+    times the step), so :func:`jaxcoh.toi.wall_toi` gives it no event. The rounds
+    recompute this from each body's current path, after every event."""
+    s = (dt - tp)[:, None]
+    travel = jnp.abs(u) * s + 0.5 * jnp.abs(alpha) * (s * s)
+    gap = jnp.minimum(x - radius[:, None], box - radius[:, None] - x)
+    return alive & jnp.any(gap <= 2.0 * travel, axis=-1)
+
+
+def wall_times(b: Bodies, rows, box, dt, page=None):
+    """Every body's earliest wall event (:func:`jaxcoh.toi.wall_toi`): absolute time
+    and wall index.
+
+    With ``page`` (a step that is not differentiated, many bodies): while at most
+    ``page`` bodies can reach a wall (:func:`may_reach_wall`), the times of impact are
+    computed for those alone and the others get none (inf, wall 0), as
+    ``wall_toi`` gives them; otherwise for every body. A gas in a large box has a
+    few such bodies among thousands."""
+    def every(_):
+        return toi.wall_toi(b.x, rows["u"], rows["alpha"], b.radius, b.tp, b.alive,
+                            b.v_rest, box, dt)
+
+    if page is None:
+        return every(None)
+    n = b.x.shape[0]
+    x, u, alpha = (jax.lax.stop_gradient(a) for a in (b.x, rows["u"], rows["alpha"]))
+    reach = may_reach_wall(x, u, alpha, b.radius, b.tp, b.alive, box, dt)
+    sel, count = broad.first_true(reach, page)
+
+    def few(_):
+        valid = jnp.arange(page) < count
+        t, which = toi.wall_toi(b.x[sel], rows["u"][sel], rows["alpha"][sel],
+                                b.radius[sel], b.tp[sel], b.alive[sel] & valid,
+                                b.v_rest[sel], box, dt)
+        to = jnp.where(valid, sel, n)
+        return (jnp.full((n,), INF, t.dtype).at[to].set(t, mode="drop"),
+                jnp.zeros((n,), which.dtype).at[to].set(which, mode="drop"))
+
+    return jax.lax.cond(count <= page, few, every, None)
+
+
+#: The rounds of a step that is not differentiated compute wall times of impact for
+#: the bodies that can reach a wall alone (:func:`wall_times`) from this many bodies,
+WALL_FROM = 1024
+#: ... while at most this many of them can.
+WALL_PAGE = 128
+
+
 def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
-                    near, tally: Tally, with_pairs: bool, last=False, page=None):
+                    near, tally: Tally, with_pairs: bool, last=False, page=None,
+                    wall_page=None):
     """One round; returns (bodies, tally, number of accepted events).
 
     ``near`` is (pairs, walls) in contact at the step start
@@ -282,13 +369,14 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
     ``last``: this is the step's last round (:func:`apply_walls`). ``page``: work on
     the candidate buffer in pages of that many slots, up to the count
     (:func:`_paged_pairs`; not differentiable), or on the whole buffer (None).
+    ``wall_page``: the wall times of impact on the bodies that can reach a wall
+    (:func:`wall_times`; not differentiable), or on every body (None).
     """
     n = b.x.shape[0]
     dt = config.dt
     box = jnp.asarray(config.box, b.x.dtype)
     rows = path.rows(b)
-    t_wall, which = toi.wall_toi(b.x, rows["u"], rows["alpha"], b.radius, b.tp, b.alive,
-                                 b.v_rest, box, dt)
+    t_wall, which = wall_times(b, rows, box, dt, wall_page)
 
     def pairs_round(args):
         b, tally = args
@@ -327,15 +415,18 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
 
     def walls_on(args):
         b, tally = args
-        return apply_walls(config, wall_law, params, path, b, rows, t_wall, which,
-                           acc_wall, near[1], last, tally)
+        if wall_page is None:
+            return apply_walls(config, wall_law, params, path, b, rows, t_wall, which,
+                               acc_wall, near[1], last, tally)
+        return _paged_walls(config, wall_law, params, path, b, rows, t_wall, which,
+                            acc_wall, near[1], last, tally, wall_page)
 
     b, tally = jax.lax.cond(n_wall > 0, walls_on, lambda args: args, (b, tally))
     return b, tally, n_pair + n_wall
 
 
 def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near,
-               tally: Tally, page=None, early=False):
+               tally: Tally, page=None, early=False, wall_page=None):
     """``config.n_rounds`` pair-and-wall rounds, then ``config.wall_rounds`` wall-only
     rounds, in one loop whose body is compiled once (the kind of round is a
     conditional on the round's index). Once a round accepts nothing, the remaining
@@ -347,11 +438,11 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
     (:func:`jaxcoh.tangents.until`; not differentiable in reverse mode), instead of
     skipping the remaining rounds one conditional at a time.
 
-    ``page``: see :func:`collision_round`."""
+    ``page``, ``wall_page``: see :func:`collision_round`."""
     n_pair_rounds, count = config.n_rounds, config.n_rounds + config.wall_rounds
     if count == 1:  # one round: nothing to skip, so no loop and no conditional
         b, tally, _ = collision_round(config, law, wall_law, params, path, b, cand, ub,
-                                      t_abs, near, tally, True, True, page)
+                                      t_abs, near, tally, True, True, page, wall_page)
         return b, tally
 
     # Each round is rematerialised in the reverse pass (tangents.remat_in_reverse;
@@ -373,7 +464,7 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
         b, tally, events = collision_round(config, law, wall_law, params, path, b,
                                            cand, ub, t_abs, near, tally,
                                            pairs if static is None else static, last,
-                                           page)
+                                           page, wall_page)
         return b, tally, events == 0
 
     def body(i, carry):
@@ -420,8 +511,10 @@ def rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near
         return run_rounds(config, law, wall_law, params, path, b, cand, ub, t_abs, near,
                           tally)
 
+    wall_page = WALL_PAGE if b.x.shape[0] >= WALL_FROM else None
+
     def fast(b, tally, params, cand, ub, t_abs, near):
         return run_rounds(config, law, wall_law, params, path, b, cand, ub, t_abs, near,
-                          tally, page, early=True)
+                          tally, page, early=True, wall_page=wall_page)
 
     return tangents.forward_only(fast, whole)(*args)

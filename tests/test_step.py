@@ -240,8 +240,10 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     page = events.page_size(cfg.pairs)
     assert page == (138 if brownian else 141)
 
-    def run(page_from):
+    def run(page_from, wall_from):
         monkeypatch.setattr(events, "PAGE_FROM", page_from)
+        monkeypatch.setattr(events, "WALL_FROM", wall_from)
+        monkeypatch.setattr(events, "WALL_PAGE", WALL_PAGE)
         step = jc.make_step(cfg)
 
         def out(e):
@@ -253,11 +255,16 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
             p.restitution)
         return s, tot, ke, dke
 
-    s1, tot1, ke1, d1 = run(events.PAGE_FROM)
-    s0, tot0, ke0, d0 = run(10**9)
+    WALL_PAGE = 12
+    s1, tot1, ke1, d1 = run(events.PAGE_FROM, 1)
+    s0, tot0, ke0, d0 = run(10**9, 10**9)
     counts = jax.jit(lambda s: make_counts(cfg)(p, s, lst)[0])
     assert int(counts(st)) > (7 if brownian else 3) * page, counts(st)
     assert int(counts(st)) <= cfg.pairs and int(counts(s1)) <= page, counts(s1)
+    # The wall events of the paged run: of every body while more than WALL_PAGE
+    # can reach a wall (the start), of those alone by the end.
+    reach = jax.jit(lambda s: _may_reach_wall_count(cfg, p, s))
+    assert int(reach(st)) > WALL_PAGE >= int(reach(s1)) > 0, (reach(st), reach(s1))
     assert int(tot1.pair_collisions) > 0 and int(tot1.merges) > 0
     for f in ("pair_collisions", "wall_collisions", "pair_resting", "merges", "status"):
         assert int(getattr(tot1, f)) == int(getattr(tot0, f)), f
@@ -269,6 +276,72 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
         same(np.asarray(getattr(tot1, f)), np.asarray(getattr(tot0, f)), f)
     same(np.asarray([ke1, d1]), np.asarray([ke0, d0]))
     assert np.isfinite(float(d1)) and float(d1) != 0.0
+
+
+def _may_reach_wall_count(cfg, p, s):
+    """How many bodies of ``s`` can reach a wall in the next step's first round."""
+    from jaxcoh import events, flight
+    from jaxcoh.step import _start
+
+    path = flight.resolve(cfg)
+    b, _, _ = _start(cfg, path, p, s)
+    rows = path.rows(b)
+    return jnp.sum(events.may_reach_wall(b.x, rows["u"], rows["alpha"], b.radius, b.tp,
+                                         b.alive, jnp.asarray(cfg.box, b.x.dtype),
+                                         cfg.dt))
+
+
+@pytest.mark.parametrize("near", [4, 40])
+def test_wall_times_of_the_bodies_that_can_reach_a_wall_are_every_bodys(near):
+    """``events.wall_times`` with a page (the wall times of impact of the bodies that
+    can reach a wall alone, while they fit in it) gives every body the time and the
+    wall that ``toi.wall_toi`` gives it. ``near`` of 300 bodies (dead ones among them)
+    can reach a wall: by their speed, by their acceleration alone (at rest, pressed
+    on), touching it, or 1.3 times their travel from it (no root in the step); the
+    others are 2.5 times their travel away. With 4 of them the page's path runs,
+    with 40 every body's."""
+    from jaxcoh import events, toi
+    from jaxcoh.flight import Bodies
+
+    rng = np.random.default_rng(11)
+    n, dt, dim = 300, 1e-4, 2
+    box = np.array([4e-4, 3e-4])
+    r = rng.uniform(2e-6, 6e-6, n)
+    u = rng.normal(0, 0.05, (n, dim))
+    alpha = rng.normal(0, 10.0, (n, dim))
+    tp = rng.uniform(0, 0.5 * dt, n)
+    s = dt - tp
+    k = np.arange(near)
+    axis, side, kind = k % dim, (k // dim) % 2, k % 4
+    sign = np.where(side, 1.0, -1.0)  # towards the wall
+    u[k, axis] = np.where(kind == 1, 0.0, sign * np.abs(u[k, axis]))
+    alpha[k[kind == 1], axis[kind == 1]] = sign[kind == 1] * 20.0
+    travel = np.abs(u) * s[:, None] + 0.5 * np.abs(alpha) * (s * s)[:, None]
+    margin = r[:, None] + 2.5 * travel  # far from every wall
+    x = rng.uniform(margin, box - margin)
+    gap = np.select([kind == 2, kind == 3], [-1e-9 * np.ones(near),
+                                             1.3 * travel[k, axis]],
+                    0.5 * travel[k, axis])
+    x[k, axis] = np.where(side, box[axis] - r[k] - gap, r[k] + gap)
+    alive = rng.random(n) < 0.9
+    b = Bodies(x=jnp.asarray(x), v=jnp.asarray(u), w=jnp.zeros((n,)),
+               tp=jnp.asarray(tp), lam=jnp.zeros(n), acc=jnp.asarray(alpha),
+               radius=jnp.asarray(r), mass=jnp.ones(n), alive=jnp.asarray(alive),
+               n_primary=jnp.ones(n, jnp.int32), v_rest=jnp.full((n,), 1e-3))
+    want_t, want_w = jax.jit(lambda b: toi.wall_toi(
+        b.x, b.v, b.acc, b.radius, b.tp, b.alive, b.v_rest, jnp.asarray(box), dt))(b)
+    got_t, got_w = jax.jit(lambda b: events.wall_times(
+        b, dict(u=b.v, alpha=b.acc), jnp.asarray(box), dt, 16))(b)
+    reach = events.may_reach_wall(b.x, b.v, b.acc, b.radius, b.tp, b.alive,
+                                  jnp.asarray(box), dt)
+    assert int(jnp.sum(reach)) == int(np.sum(alive[:near]))
+    hit = np.isfinite(np.asarray(want_t))
+    assert 0 < hit.sum() and not hit[near:].any()
+    assert not hit[:near][(kind == 3) | ~alive[:near]].any()
+    got_t = np.asarray(got_t)
+    np.testing.assert_array_equal(np.isfinite(got_t), hit)
+    assert_same_to_rounding(got_t[hit], np.asarray(want_t)[hit], "time")
+    np.testing.assert_array_equal(got_w, want_w)
 
 
 def test_step_end_touching_set_holds_every_contact_the_solvers_count():
