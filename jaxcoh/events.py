@@ -308,7 +308,7 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
 
 
 def may_reach_wall(x, u, alpha, radius, tp, alive, box, dt):
-    """Per body: whether its path to the step end can reach a wall (host of
+    """Per body: whether its path to the step end can reach a wall (the test of
     :func:`wall_times`). A body whose gap to every wall exceeds twice its largest
     travel on its current parabola, |u| s + |alpha| s^2 / 2 with s = dt - tp, has no
     root of that gap in the step, round-off included (the root would lie past 1.4
