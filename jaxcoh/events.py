@@ -171,8 +171,9 @@ def apply_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, 
     return b, tally
 
 
-#: The fields of :class:`Bodies` that :func:`apply_walls` reads or writes.
-_WALL_FIELDS = ("x", "v", "w", "tp", "lam", "acc", "radius", "mass", "v_rest")
+#: The fields of :class:`Bodies` that :func:`apply_walls` writes, and those it reads.
+_WALL_WRITES = ("x", "v", "w", "tp", "acc")
+_WALL_READS = _WALL_WRITES + ("radius", "mass", "v_rest")
 
 
 def _paged_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, accept,
@@ -186,14 +187,14 @@ def _paged_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which,
     def few(args):
         b, tally = args
         valid = jnp.arange(page) < count
-        sub = b.replace(**{k: getattr(b, k)[sel] for k in _WALL_FIELDS})
+        sub = b.replace(**{k: getattr(b, k)[sel] for k in _WALL_READS})
         sub_tally = tally.replace(cohesive=jnp.zeros((page,), tally.cohesive.dtype))
         sub, sub_tally = apply_walls(config, wall_law, params, path, sub, take(rows, sel),
                                      t_wall[sel], which[sel], accept[sel] & valid,
                                      near_wall[sel], last, sub_tally)
         to = jnp.where(valid, sel, n)
         b = b.replace(**{k: getattr(b, k).at[to].set(getattr(sub, k), mode="drop")
-                         for k in ("x", "v", "w", "tp", "acc")})
+                         for k in _WALL_WRITES})
         return b, sub_tally.replace(
             cohesive=tally.cohesive.at[to].add(sub_tally.cohesive, mode="drop"))
 
@@ -336,8 +337,8 @@ def wall_times(b: Bodies, rows, box, dt, page=None):
     if page is None:
         return every(None)
     n = b.x.shape[0]
-    x, u, alpha = (jax.lax.stop_gradient(a) for a in (b.x, rows["u"], rows["alpha"]))
-    reach = may_reach_wall(x, u, alpha, b.radius, b.tp, b.alive, box, dt)
+    reach = may_reach_wall(b.x, rows["u"], rows["alpha"], b.radius, b.tp, b.alive, box,
+                           dt)
     sel, count = broad.first_true(reach, page)
 
     def few(_):
