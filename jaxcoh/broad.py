@@ -41,6 +41,13 @@ class Pairs:
     def overflow(self) -> jax.Array:
         return self.count > self.size
 
+    def head(self, k: int) -> Pairs:
+        """The first ``k`` slots (the whole set while the count fits in them: the
+        set is compacted); ``count`` stays the set's."""
+        if k >= self.size:
+            return self
+        return Pairs(i=self.i[:k], j=self.j[:k], valid=self.valid[:k], count=self.count)
+
 
 def first_true(mask, size: int):
     """Indices of the first ``size`` True entries of ``mask`` (1-D), in order, padded
@@ -243,8 +250,7 @@ def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
     """
     def on(k: int):
         def test(_):
-            c = cand if k == cand.size else Pairs(
-                i=cand.i[:k], j=cand.j[:k], valid=cand.valid[:k], count=cand.count)
+            c = cand.head(k)
             s = slack(c) if callable(slack) else slack[:k]
             xs = jax.lax.stop_gradient(x)
             pi, pj = c.i, c.j

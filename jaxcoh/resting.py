@@ -47,6 +47,42 @@ def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
 
 
+#: Touching sets of at least this many slots are worked on in their first half,
+#: by a step that is not differentiated, while every set's count fits in it
+#: (:func:`on_used`).
+HALF_FROM = 1024
+
+
+def on_used(fn, sets, per_slot, *args):
+    """``fn(sets, per_slot, *args) -> (out, slot_out)`` on the used part of the sets.
+
+    ``sets`` are touching sets of one size (compacted: their pairs fill the first
+    ``count`` slots), ``per_slot`` arrays with one entry per slot of them, and
+    ``slot_out`` ``fn``'s arrays of one entry per slot, 0 at an empty slot. From
+    :data:`HALF_FROM` slots, a program that is not differentiated runs ``fn`` on
+    the sets' first half while every count fits in it (a ``lax.cond``), and pads
+    ``slot_out`` back with zeros: the same values at half the cost of the pair
+    arithmetic (a buffer is sized at twice the start's need, and a gas's contacts
+    fall as its bodies merge). Differentiated, ``fn`` runs on the whole sets
+    (:func:`jaxcoh.tangents.forward_only`), so a gradient holds one derivative.
+    """
+    size = sets[0].size
+    if size < HALF_FROM:
+        return fn(sets, per_slot, *args)
+    half = size // 2
+
+    def on_half(sets, per_slot, *args):
+        out, slot_out = fn([s.head(half) for s in sets], [a[:half] for a in per_slot],
+                           *args)
+        return out, [jnp.pad(a, (0, size - half)) for a in slot_out]
+
+    def fast(sets, per_slot, *args):
+        fits = jnp.max(jnp.stack([s.count for s in sets])) <= half
+        return jax.lax.cond(fits, on_half, fn, sets, per_slot, *args)
+
+    return tangents.forward_only(fast, fn)(sets, per_slot, *args)
+
+
 def persisting(x, v, radius, alive, a_scale, pairs, box):
     """Contacts at the step start that can be resting: (pairs (k,), walls (n, 2 dim),
     indexed ``2 axis + side`` as :func:`jaxcoh.toi.wall_toi`).

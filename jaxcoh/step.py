@@ -184,8 +184,14 @@ def make_step(config: Config):
             config.contacts)
         a_scale = b.v_rest / (config.rest_factor * dt) if config.rest_factor else \
             jnp.zeros_like(b.v_rest)
-        acc_s, j_wall_s, j_pair_s = resting.support(b, start_set, tol, bx, dt, sweeps,
-                                                    a_scale)
+
+        def support(sets, _, b, bx, a_scale):
+            acc_s, j_wall_s, j_pair_s = resting.support(b, sets[0], tol, bx, dt, sweeps,
+                                                        a_scale)
+            return (acc_s, j_wall_s), [j_pair_s]
+
+        (acc_s, j_wall_s), (j_pair_s,) = resting.on_used(support, [start_set], [], b, bx,
+                                                         a_scale)
         b = b.replace(acc=acc_s)
 
         # Collision rounds (only contacts that touch at the step start can rest).
@@ -202,15 +208,23 @@ def make_step(config: Config):
         end_set = broad.touching(
             cand, xf, b.radius, b.alive,
             lambda c: resting.end_slack(b.radius, b.v_rest, c, tol, dt), config.contacts)
-        xf, n_over, max_over = resting.project(xf, b.radius, b.mass, b.alive, end_set,
-                                               tol, bx, sweeps)
-        vf, j_wall_r, j_pair_r = resting.rest(xf, vf, b.radius, b.mass, b.alive,
-                                              b.v_rest, end_set, tol, bx, dt, sweeps,
-                                              a_scale)
-        j_wall = j_wall_s * dt + j_wall_r
-        vf, wf, j_fric = resting.friction(params, xf, vf, b.w, b.radius, b.mass, b.alive,
-                                          j_wall, ((end_set, j_pair_r),
-                                                   (start_set, j_pair_s * dt)))
+
+        def settle(sets, per_slot, params, b, xf, vf, j_wall_s, bx, a_scale):
+            end_set, start_set = sets
+            xf, n_over, max_over = resting.project(xf, b.radius, b.mass, b.alive,
+                                                   end_set, tol, bx, sweeps)
+            vf, j_wall_r, j_pair_r = resting.rest(xf, vf, b.radius, b.mass, b.alive,
+                                                  b.v_rest, end_set, tol, bx, dt, sweeps,
+                                                  a_scale)
+            j_wall = j_wall_s * dt + j_wall_r
+            vf, wf, j_fric = resting.friction(
+                params, xf, vf, b.w, b.radius, b.mass, b.alive, j_wall,
+                ((end_set, j_pair_r), (start_set, per_slot[0] * dt)))
+            return (xf, vf, wf, n_over, max_over, j_wall, j_fric), []
+
+        (xf, vf, wf, n_over, max_over, j_wall, j_fric), _ = resting.on_used(
+            settle, [end_set, start_set], [j_pair_s], params, b, xf, vf, j_wall_s, bx,
+            a_scale)
 
         status = jnp.zeros((), jnp.int32)
         status |= jnp.where(nbrs.did_overflow, int(Status.NEIGHBOR_OVERFLOW), 0)

@@ -278,6 +278,103 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     assert np.isfinite(float(d1)) and float(d1) != 0.0
 
 
+def test_on_used_works_on_the_first_half_while_every_count_fits(monkeypatch):
+    """resting.on_used: with sets of 30 slots, fn sees their first 15 slots while
+    every set's count is at most 15 (per-slot outputs padded back with zeros), all
+    30 once one count is above; under jvp always all 30 (the whole sets when
+    differentiated); below HALF_FROM slots always all of them."""
+    from jaxcoh import broad, resting
+
+    monkeypatch.setattr(resting, "HALF_FROM", 30)
+    idx = jnp.arange(30, dtype=jnp.int32)
+
+    def sets(counts):
+        return [broad.Pairs(i=idx, j=idx + 1, valid=idx < c, count=jnp.int32(c))
+                for c in counts]
+
+    def fn(sets, per_slot, a):
+        seen = jnp.asarray(sets[0].size, a.dtype)
+        return a * seen, [jnp.where(sets[0].valid, per_slot[0] + a, 0.0)]
+
+    w = jnp.arange(30.0)
+    for counts, size in (((15, 3), 15), ((0, 0), 15), ((15, 16), 30), ((31, 2), 30)):
+        out, (slot,) = jax.jit(lambda a, c=counts: resting.on_used(fn, sets(c), [w], a))(
+            2.0)
+        assert float(out) == 2.0 * size, (counts, out)
+        assert slot.shape == (30,)
+        want = np.where(np.arange(30) < counts[0], np.arange(30.0) + 2.0, 0.0)
+        np.testing.assert_array_equal(np.asarray(slot), want)
+    _, d = jax.jvp(lambda a: resting.on_used(fn, sets((3, 3)), [w], a)[0], (2.0,), (1.0,))
+    assert float(d) == 30.0
+    monkeypatch.setattr(resting, "HALF_FROM", 31)
+    out, _ = jax.jit(lambda a: resting.on_used(fn, sets((3, 3)), [w], a))(2.0)
+    assert float(out) == 60.0
+
+
+def test_touching_set_halves_give_the_whole_sets_results(monkeypatch):
+    """12 spheres dropped into a bin (the ``pile`` fixture's) settle, their touching
+    sets in a buffer of 30 slots: at most 15 touching pairs for the first ~300
+    steps, more than 15 later. With HALF_FROM at 1 the step works on the sets' first
+    15 slots while they fit and on all 30 after (resting.on_used). Along the
+    trajectory, each step, from the same state, gives the same event counts as the
+    step without halves (HALF_FROM above the buffer), exactly, and the same state,
+    tallies and forward-mode derivatives in the friction coefficient f (whole sets
+    when differentiated) to rounding. Step by step, not over a rollout: a bouncing
+    pile is chaotic, and the rollouts of two XLA programs of the same arithmetic
+    part after a few hundred steps (each program's own rounding; 600-step rollouts
+    of the one whole-set step gave 5297 to 5633 pair events as the program around
+    it changed)."""
+    from jaxcoh import resting
+
+    n, r = 12, 0.01
+    cfg = jc.Config(dim=2, box=(0.13, 0.5), dt=1e-3, capacity=n, drag="none",
+                    cohesion="none", criterion="none", contact_capacity=30)
+    p = no_fluid(restitution=0.5, friction=0.3)
+    rng = np.random.default_rng(0)
+    pos = np.array([[0.02 + 0.03 * (k % 3) + 0.002 * rng.random(), 0.03 + 0.025 *
+                     (k // 3)] for k in range(n)])
+    s = jc.init_state(cfg, p, pos, r)
+    lst = jc.allocate(cfg, s)
+
+    def steps(half_from):
+        monkeypatch.setattr(resting, "HALF_FROM", half_from)
+        step = jc.make_step(cfg)
+        forward = compiling.jit(lambda s, lst: step(p, s, lst))
+
+        def moved(f, s):
+            out = step(p.replace(friction=f), s, lst)[0]
+            return out.position, out.velocity, out.spin
+
+        tangent = compiling.jit(lambda s: jax.jvp(lambda f: moved(f, s), (p.friction,),
+                                                  (1.0,))[1])
+        forward(s, lst), tangent(s)  # both compiled under this HALF_FROM
+        return forward, tangent
+
+    (f1, t1), (f0, t0) = steps(1), steps(10**9)
+    same = assert_same_to_rounding
+    touching, derivatives = [], 0
+    for k in range(600):
+        (s1, _, i1), (s0, lst, i0) = f1(s, lst), f0(s, lst)
+        for f in ("pair_collisions", "wall_collisions", "pair_resting", "wall_resting",
+                  "overlaps", "contacts", "status"):
+            assert int(getattr(i1, f)) == int(getattr(i0, f)), (k, f)
+        for f in ("position", "velocity", "spin"):
+            same(np.asarray(getattr(s1, f)), np.asarray(getattr(s0, f)), f"{k} {f}")
+        for f in ("wall_impulse", "max_overlap"):
+            same(np.asarray(getattr(i1, f)), np.asarray(getattr(i0, f)), f"{k} {f}")
+        if k % 50 == 49:
+            d1, d0 = t1(s), t0(s)
+            for a, b in zip(d1, d0, strict=True):
+                same(np.asarray(a), np.asarray(b), f"{k} derivative")
+            derivatives += any(np.any(np.asarray(a) != 0) for a in d1)
+        touching.append(int(i0.contacts))
+        s = s0
+    touching = np.asarray(touching)
+    assert touching[:300].max() <= 15 < touching.max() <= 30, touching  # both ran
+    assert derivatives > 0
+    assert int(i0.pair_resting) > 0 or int(i0.wall_resting) > 0
+
+
 def _may_reach_wall_count(cfg, p, s):
     """How many bodies of ``s`` can reach a wall in the next step's first round."""
     from jaxcoh import events, flight
