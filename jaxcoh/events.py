@@ -66,14 +66,26 @@ def _gather_update(owner, old, new_i, new_j):
     return jnp.where(mask, picked, old)
 
 
+def _scatter_update(pi, pj, acc, old, new_i, new_j):
+    """:func:`_gather_update` as writes of the accepted events' rows alone (each
+    body is in at most one accepted event): the same values, at a cost that
+    follows the events, not the bodies."""
+    n = old.shape[0]
+    return (old.at[jnp.where(acc, pi, n)].set(new_i, mode="drop")
+            .at[jnp.where(acc, pj, n)].set(new_j, mode="drop"))
+
+
 def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_pair,
                 owner, t_abs, near_pair, tally: Tally):
     """Apply the accepted pair events; bodies fly on from their time of impact.
 
     ``ri``, ``rj``: the path rows of each candidate's two bodies (gathered once per
-    round, for the time of impact and here). Returns (bodies, tally, each
-    candidate's relaxed stick probability, 0 where not accepted: the caller adds
-    its sum to ``merges_soft``)."""
+    round, for the time of impact and here). ``owner``: each body's row in
+    concat(i side, j side) of its accepted event, or -1 (every body reads its
+    values from it); None: the accepted events write their bodies' values
+    (:func:`_scatter_update`: a page of events among many bodies).
+    Returns (bodies, tally, each candidate's relaxed stick probability, 0 where
+    not accepted: the caller adds its sum to ``merges_soft``)."""
     pi, pj = cand.i, cand.j
     t0 = jnp.maximum(ri["tp"], rj["tp"])
     t = jnp.where(acc_pair, t_pair, t0)
@@ -119,15 +131,16 @@ def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_
 
     if config.merge and law.merges:
         new = jax.lax.cond(jnp.any(merge), with_merges, lambda new: new, new)
-    upd = {k: _gather_update(owner, getattr(b, k), *v) for k, v in new.items()}
+    update = (functools.partial(_gather_update, owner) if owner is not None else
+              functools.partial(_scatter_update, pi, pj, acc_pair))
+    upd = {k: update(getattr(b, k), *v) for k, v in new.items()}
     n_i, n_j = b.n_primary[pi], b.n_primary[pj]
-    n_prim = _gather_update(owner, b.n_primary,
-                            jnp.where(keep_i, n_i + n_j, jnp.where(keep_j, 0, n_i)),
-                            jnp.where(keep_j, n_i + n_j, jnp.where(keep_i, 0, n_j)))
-    dead = _gather_update(owner, jnp.zeros_like(b.alive), keep_j, keep_i)
+    n_prim = update(b.n_primary,
+                    jnp.where(keep_i, n_i + n_j, jnp.where(keep_j, 0, n_i)),
+                    jnp.where(keep_j, n_i + n_j, jnp.where(keep_i, 0, n_j)))
+    dead = update(jnp.zeros_like(b.alive), keep_j, keep_i)
     j_c = jnp.where(acc_pair, out.j_c, 0.0)
-    cohesive = tally.cohesive + _gather_update(owner, jnp.zeros_like(tally.cohesive),
-                                               j_c, j_c)
+    cohesive = tally.cohesive + update(jnp.zeros_like(tally.cohesive), j_c, j_c)
     b = b.replace(alive=b.alive & ~dead, n_primary=n_prim, **upd)
     tally = tally.replace(
         pair_collisions=tally.pair_collisions + _count(acc_pair),
@@ -282,15 +295,9 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
         rows_k = jnp.minimum(broad.search(running, q + 1), size - 1)
         acc = q < n_pair
         c = broad.Pairs(i=cand.i[rows_k], j=cand.j[rows_k], valid=acc, count=n_pair)
-        # Each body's event, as a row of this page's concat(i side, j side).
-        at = jnp.full((size,), -1, jnp.int32).at[jnp.where(acc, rows_k, size)].set(
-            local, mode="drop")
-        side_j = owner >= size
-        slot = at[jnp.where(side_j, owner - size, jnp.maximum(owner, 0))]
-        own = jnp.where((owner >= 0) & (slot >= 0), slot + page * side_j, -1)
         b, tally, soft = apply_pairs(config, law, params, path, b, take(rows, c.i),
-                                     take(rows, c.j), c, t_pair[rows_k], acc, own, t_abs,
-                                     near_pair[rows_k], tally)
+                                     take(rows, c.j), c, t_pair[rows_k], acc, None,
+                                     t_abs, near_pair[rows_k], tally)
         soft_all = soft_all.at[jnp.where(acc, rows_k, size)].set(soft, mode="drop")
         return p + 1, b, tally, soft_all
 
