@@ -63,14 +63,25 @@ def first_true(mask, size: int):
     running count of every entry is not needed. Against the running count by
     ``jnp.cumsum`` for every mask: the settled demo's candidate pass (32809
     entries, 2388 slots, 2 candidates) 300 -> 102 us, its touching sets (2388
-    entries, 32 slots) 44-55 -> 27-28 us (benchmarks/README.md).
+    entries, 32 slots) 44-55 -> 27-28 us (benchmarks/README.md). From
+    :data:`HALF_FROM` slots, while the count fits in the first half of them, only
+    those are searched for (the rest hold 0).
     """
     n = mask.shape[0]
     if n == 0:
         return jnp.zeros((size,), jnp.int32), jnp.zeros((), jnp.int32)
     def every_slot(cs):
-        sel = search(cs, jnp.arange(1, size + 1, dtype=jnp.int32))
-        return jnp.where(sel < n, sel, 0)
+        def first(k):
+            sel = search(cs, jnp.arange(1, k + 1, dtype=jnp.int32))
+            return jnp.concatenate([jnp.where(sel < n, sel, 0),
+                                    jnp.zeros((size - k,), jnp.int32)])
+
+        if size < HALF_FROM:
+            return first(size)
+        # The slots past the count hold 0: while the count fits in the first half of
+        # the slots, only those are searched for.
+        return jax.lax.cond(cs[-1] <= size // 2, lambda: first(size // 2),
+                            lambda: first(size))
 
     if n < FEW_FROM or n >= 2**24:
         cs = running_count(mask)
@@ -97,6 +108,9 @@ def first_true(mask, size: int):
 
 #: Entries of a block of :func:`first_true` and :func:`running_count`.
 BLOCK = 16
+#: :func:`first_true` and :func:`touching` fill the first half of a set of at least
+#: this many slots alone while its count fits in it.
+HALF_FROM = 1024
 #: :func:`first_true` searches the blocks first from masks of this many entries.
 FEW_FROM = 4096
 #: ... and fills this many slots that way while the mask holds at most as many.
@@ -246,7 +260,8 @@ def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
     ``cand``). The resting-contact solvers and the overlap projection run on this
     set. While the candidates fit in the first :data:`PAGE` slots of a larger
     buffer (they are compacted: a settled run's few), only those slots are tested,
-    with the same result.
+    with the same result; so are the first half of a buffer of :data:`HALF_FROM`
+    slots or more while they fit in it.
     """
     def on(k: int):
         def test(_):
@@ -261,4 +276,7 @@ def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
 
     if cand.size <= 2 * PAGE:
         return on(cand.size)(None)
-    return jax.lax.cond(cand.count <= PAGE, on(PAGE), on(cand.size), None)
+    if cand.size < HALF_FROM:
+        return jax.lax.cond(cand.count <= PAGE, on(PAGE), on(cand.size), None)
+    which = (cand.count > PAGE).astype(jnp.int32) + (cand.count > cand.size // 2)
+    return jax.lax.switch(which, [on(PAGE), on(cand.size // 2), on(cand.size)], None)

@@ -146,9 +146,10 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
     entries in order, padded with 0, and the full count (above ``size`` when the
     buffer is short), for sparse, dense, empty and all-True masks, short ones and
     ones long enough for the search among blocks (FEW_FROM), with a few True
-    entries (at most PAGE: one page) or more; with the CPU's search and running
-    count and with the other backends' (run here on the CPU). broad.running_count
-    equals NumPy's cumsum."""
+    entries (at most PAGE: one page) or more; for a buffer of HALF_FROM slots or
+    more, with a count within its first half (only those slots are searched for)
+    or beyond; with the CPU's search and running count and with the other
+    backends' (run here on the CPU). broad.running_count equals NumPy's cumsum."""
     from jaxcoh import broad
 
     monkeypatch.setattr(broad, "SEARCH_CPU", method)
@@ -159,12 +160,12 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
     big = broad.FEW_FROM + 37
     for m, p_true in ((1, 1.0), (7, 0.0), (500, 0.02), (500, 0.5), (4000, 0.999),
                       (big, 0.0), (big, 3 / big), (big, broad.PAGE / big),
-                      (big, 0.05), (big, 1.0)):
+                      (big, 0.05), (big, 0.2), (big, 1.0)):
         mask = rng.random(m) < p_true
         np.testing.assert_array_equal(np.asarray(cum(jnp.asarray(mask))),
                                       np.cumsum(mask))
         want = np.flatnonzero(mask)
-        for size in (1, 8, 64, 600):
+        for size in (1, 8, 64, 600, broad.HALF_FROM + 176):
             sel, count = f(jnp.asarray(mask), size)
             got = np.asarray(sel)
             assert int(count) == want.size
@@ -173,15 +174,20 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
             assert np.all(got[k:] == 0)
 
 
-@pytest.mark.parametrize("count", [5, 64, 65, 240])
-def test_touching_set_is_every_close_candidate_in_order(count):
+@pytest.mark.parametrize("count", [5, 64, 65, 150, 151, 240])
+@pytest.mark.parametrize("half_from", [None, 300])
+def test_touching_set_is_every_close_candidate_in_order(count, half_from, monkeypatch):
     """broad.touching against NumPy: the valid candidates (the first ``count`` of a
     300-slot buffer) of two live bodies whose gap is at most the slack, in buffer
     order, padded with 0, and their full count (over a short buffer too). With at
-    most PAGE candidates only the buffer's first PAGE slots are tested (5, 64), else
-    the whole buffer (65, 240): both give NumPy's set. The slack is given per pair
-    (a function of the tested pairs) or as an array for the whole buffer."""
+    most PAGE candidates only the buffer's first PAGE slots are tested (5, 64); from
+    HALF_FROM slots (300 here) with at most half the buffer's, only its first half
+    (65, 150); else the whole buffer: all give NumPy's set. The slack is given per
+    pair (a function of the tested pairs) or as an array for the whole buffer."""
     from jaxcoh import broad
+
+    if half_from is not None:
+        monkeypatch.setattr(broad, "HALF_FROM", half_from)
 
     rng = np.random.default_rng(7)
     n, size = 40, 300
