@@ -12,6 +12,7 @@ buffer and repeats the chunk).
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -64,8 +65,8 @@ def first_true(mask, size: int):
     ``jnp.cumsum`` for every mask: the settled demo's candidate pass (32809
     entries, 2388 slots, 2 candidates) 300 -> 102 us, its touching sets (2388
     entries, 32 slots) 44-55 -> 27-28 us (benchmarks/README.md). From
-    :data:`HALF_FROM` slots, while the count fits in the first half of them, only
-    those are searched for (the rest hold 0).
+    :data:`PREFIX_FROM` slots, only the first :func:`prefixes` of them that the
+    count fits in are searched for (the rest hold 0).
     """
     n = mask.shape[0]
     if n == 0:
@@ -76,12 +77,13 @@ def first_true(mask, size: int):
             return jnp.concatenate([jnp.where(sel < n, sel, 0),
                                     jnp.zeros((size - k,), jnp.int32)])
 
-        if size < HALF_FROM:
+        # The slots past the count hold 0: only the first prefix of the slots that
+        # the count fits in is searched for.
+        sizes = prefixes(size)
+        if not sizes:
             return first(size)
-        # The slots past the count hold 0: while the count fits in the first half of
-        # the slots, only those are searched for.
-        return jax.lax.cond(cs[-1] <= size // 2, lambda: first(size // 2),
-                            lambda: first(size))
+        return jax.lax.switch(prefix_index(cs[-1], sizes),
+                              [functools.partial(first, k) for k in sizes + (size,)])
 
     if n < FEW_FROM or n >= 2**24:
         cs = running_count(mask)
@@ -108,9 +110,30 @@ def first_true(mask, size: int):
 
 #: Entries of a block of :func:`first_true` and :func:`running_count`.
 BLOCK = 16
-#: :func:`first_true` and :func:`touching` fill the first half of a set of at least
-#: this many slots alone while its count fits in it.
-HALF_FROM = 1024
+#: Sets of at least this many slots are worked on in their first sixteenth or
+#: first half while their count fits in it (:func:`prefixes`).
+PREFIX_FROM = 1024
+
+
+def prefixes(size: int) -> tuple[int, ...]:
+    """The prefixes of a compacted set of ``size`` slots that the work on it is cut
+    to while its count fits in one: a sixteenth and a half of it, from
+    :data:`PREFIX_FROM` slots (none below).
+
+    A buffer is sized at twice a start's need, so a set that keeps its start's
+    count fits in the half; one whose count falls (a gas whose bodies merge: the
+    throughput case's candidates go from 2618 to about 200 of 5236 slots within
+    ten steps, its touching pairs at the step end from 533 to about 50) fits in
+    the sixteenth. Each prefix is one more copy of the work in the program, a
+    branch of a ``lax.switch``: under ``vmap``, every branch runs.
+    """
+    return (size // 16, size // 2) if size >= PREFIX_FROM else ()
+
+
+def prefix_index(count, sizes):
+    """The index of the first of ``sizes`` (ascending) that ``count`` fits in, or
+    ``len(sizes)`` when it fits in none (traced)."""
+    return sum((count > k).astype(jnp.int32) for k in sizes)
 #: :func:`first_true` searches the blocks first from masks of this many entries.
 FEW_FROM = 4096
 #: ... and fills this many slots that way while the mask holds at most as many.
@@ -260,8 +283,8 @@ def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
     ``cand``). The resting-contact solvers and the overlap projection run on this
     set. While the candidates fit in the first :data:`PAGE` slots of a larger
     buffer (they are compacted: a settled run's few), only those slots are tested,
-    with the same result; so are the first half of a buffer of :data:`HALF_FROM`
-    slots or more while they fit in it.
+    with the same result; so are the first :func:`prefixes` of a larger buffer that
+    they fit in.
     """
     def on(k: int):
         def test(_):
@@ -276,7 +299,7 @@ def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
 
     if cand.size <= 2 * PAGE:
         return on(cand.size)(None)
-    if cand.size < HALF_FROM:
-        return jax.lax.cond(cand.count <= PAGE, on(PAGE), on(cand.size), None)
-    which = (cand.count > PAGE).astype(jnp.int32) + (cand.count > cand.size // 2)
-    return jax.lax.switch(which, [on(PAGE), on(cand.size // 2), on(cand.size)], None)
+    sizes = tuple(k for k in prefixes(cand.size) if k > PAGE)
+    sizes = (PAGE,) + sizes
+    return jax.lax.switch(prefix_index(cand.count, sizes),
+                          [on(k) for k in sizes + (cand.size,)], None)

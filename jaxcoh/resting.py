@@ -24,7 +24,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from jaxcoh import contact, tangents
+from jaxcoh import broad, contact, tangents
 
 #: Contacts within this fraction of r_i + r_j (of r at a wall) count as touching for
 #: the resting decision: only a contact that persists from the step start (or one the
@@ -47,38 +47,35 @@ def _dot(a, b):
     return jnp.sum(a * b, axis=-1)
 
 
-#: Touching sets of at least this many slots are worked on in their first half,
-#: by a step that is not differentiated, while every set's count fits in it
-#: (:func:`on_used`).
-HALF_FROM = 1024
-
-
 def on_used(fn, sets, per_slot, *args):
     """``fn(sets, per_slot, *args) -> (out, slot_out)`` on the used part of the sets.
 
     ``sets`` are touching sets of one size (compacted: their pairs fill the first
     ``count`` slots), ``per_slot`` arrays with one entry per slot of them, and
-    ``slot_out`` ``fn``'s arrays of one entry per slot, 0 at an empty slot. From
-    :data:`HALF_FROM` slots, a program that is not differentiated runs ``fn`` on
-    the sets' first half while every count fits in it (a ``lax.cond``), and pads
-    ``slot_out`` back with zeros: the same values at half the cost of the pair
-    arithmetic (a buffer is sized at twice the start's need, and a gas's contacts
-    fall as its bodies merge). Differentiated, ``fn`` runs on the whole sets
+    ``slot_out`` ``fn``'s arrays of one entry per slot, 0 at an empty slot. A
+    program that is not differentiated runs ``fn`` on the sets' first
+    :func:`jaxcoh.broad.prefixes` that every count fits in (a ``lax.switch``; a
+    sixteenth or a half of a buffer of 1024 slots or more), and pads ``slot_out``
+    back with zeros: the same values at a fraction of the cost of the pair
+    arithmetic. Differentiated, ``fn`` runs on the whole sets
     (:func:`jaxcoh.tangents.forward_only`), so a gradient holds one derivative.
     """
     size = sets[0].size
-    if size < HALF_FROM:
+    sizes = broad.prefixes(size)
+    if not sizes:
         return fn(sets, per_slot, *args)
-    half = size // 2
 
-    def on_half(sets, per_slot, *args):
-        out, slot_out = fn([s.head(half) for s in sets], [a[:half] for a in per_slot],
-                           *args)
-        return out, [jnp.pad(a, (0, size - half)) for a in slot_out]
+    def on(k):
+        def cut(sets, per_slot, *args):
+            out, slot_out = fn([s.head(k) for s in sets], [a[:k] for a in per_slot],
+                               *args)
+            return out, [jnp.pad(a, (0, size - k)) for a in slot_out]
+        return cut
 
     def fast(sets, per_slot, *args):
-        fits = jnp.max(jnp.stack([s.count for s in sets])) <= half
-        return jax.lax.cond(fits, on_half, fn, sets, per_slot, *args)
+        most = jnp.max(jnp.stack([s.count for s in sets]))
+        return jax.lax.switch(broad.prefix_index(most, sizes),
+                              [on(k) for k in sizes] + [fn], sets, per_slot, *args)
 
     return tangents.forward_only(fast, fn)(sets, per_slot, *args)
 

@@ -146,9 +146,9 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
     entries in order, padded with 0, and the full count (above ``size`` when the
     buffer is short), for sparse, dense, empty and all-True masks, short ones and
     ones long enough for the search among blocks (FEW_FROM), with a few True
-    entries (at most PAGE: one page) or more; for a buffer of HALF_FROM slots or
-    more, with a count within its first half (only those slots are searched for)
-    or beyond; with the CPU's search and running count and with the other
+    entries (at most PAGE: one page) or more; for a buffer of PREFIX_FROM slots or
+    more (2400), with a count within its first sixteenth or half (only those slots
+    are searched for) or beyond; with the CPU's search and running count and with the other
     backends' (run here on the CPU). broad.running_count equals NumPy's cumsum."""
     from jaxcoh import broad
 
@@ -160,12 +160,12 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
     big = broad.FEW_FROM + 37
     for m, p_true in ((1, 1.0), (7, 0.0), (500, 0.02), (500, 0.5), (4000, 0.999),
                       (big, 0.0), (big, 3 / big), (big, broad.PAGE / big),
-                      (big, 0.05), (big, 0.2), (big, 1.0)):
+                      (big, 0.02), (big, 0.05), (big, 0.2), (big, 1.0)):
         mask = rng.random(m) < p_true
         np.testing.assert_array_equal(np.asarray(cum(jnp.asarray(mask))),
                                       np.cumsum(mask))
         want = np.flatnonzero(mask)
-        for size in (1, 8, 64, 600, broad.HALF_FROM + 176):
+        for size in (1, 8, 64, 600, 2400):
             sel, count = f(jnp.asarray(mask), size)
             got = np.asarray(sel)
             assert int(count) == want.size
@@ -175,19 +175,20 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
 
 
 @pytest.mark.parametrize("count", [5, 64, 65, 150, 151, 240])
-@pytest.mark.parametrize("half_from", [None, 300])
-def test_touching_set_is_every_close_candidate_in_order(count, half_from, monkeypatch):
+@pytest.mark.parametrize("prefix_from", [None, 300])
+def test_touching_set_is_every_close_candidate_in_order(count, prefix_from, monkeypatch):
     """broad.touching against NumPy: the valid candidates (the first ``count`` of a
     300-slot buffer) of two live bodies whose gap is at most the slack, in buffer
     order, padded with 0, and their full count (over a short buffer too). With at
     most PAGE candidates only the buffer's first PAGE slots are tested (5, 64); from
-    HALF_FROM slots (300 here) with at most half the buffer's, only its first half
-    (65, 150); else the whole buffer: all give NumPy's set. The slack is given per
-    pair (a function of the tested pairs) or as an array for the whole buffer."""
+    PREFIX_FROM slots (300 here) with at most half the buffer's, only its first half
+    (65, 150; its sixteenth is below PAGE); else the whole buffer: all give NumPy's
+    set. The slack is given per pair (a function of the tested pairs) or as an
+    array for the whole buffer."""
     from jaxcoh import broad
 
-    if half_from is not None:
-        monkeypatch.setattr(broad, "HALF_FROM", half_from)
+    if prefix_from is not None:
+        monkeypatch.setattr(broad, "PREFIX_FROM", prefix_from)
 
     rng = np.random.default_rng(7)
     n, size = 40, 300
@@ -284,15 +285,17 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     assert np.isfinite(float(d1)) and float(d1) != 0.0
 
 
-def test_on_used_works_on_the_first_half_while_every_count_fits(monkeypatch):
-    """resting.on_used: with sets of 30 slots, fn sees their first 15 slots while
-    every set's count is at most 15 (per-slot outputs padded back with zeros), all
-    30 once one count is above; under jvp always all 30 (the whole sets when
-    differentiated); below HALF_FROM slots always all of them."""
+def test_on_used_works_on_the_first_prefix_that_every_count_fits_in(monkeypatch):
+    """resting.on_used: with sets of 32 slots (prefixes of 2 and 16 slots), fn sees
+    their first 2 slots while every set's count is at most 2, their first 16 while
+    at most 16 (per-slot outputs padded back with zeros), all 32 once one count is
+    above; under jvp always all 32 (the whole sets when differentiated); below
+    PREFIX_FROM slots always all of them."""
     from jaxcoh import broad, resting
 
-    monkeypatch.setattr(resting, "HALF_FROM", 30)
-    idx = jnp.arange(30, dtype=jnp.int32)
+    monkeypatch.setattr(broad, "PREFIX_FROM", 32)
+    assert broad.prefixes(32) == (2, 16)
+    idx = jnp.arange(32, dtype=jnp.int32)
 
     def sets(counts):
         return [broad.Pairs(i=idx, j=idx + 1, valid=idx < c, count=jnp.int32(c))
@@ -302,35 +305,36 @@ def test_on_used_works_on_the_first_half_while_every_count_fits(monkeypatch):
         seen = jnp.asarray(sets[0].size, a.dtype)
         return a * seen, [jnp.where(sets[0].valid, per_slot[0] + a, 0.0)]
 
-    w = jnp.arange(30.0)
-    for counts, size in (((15, 3), 15), ((0, 0), 15), ((15, 16), 30), ((31, 2), 30)):
+    w = jnp.arange(32.0)
+    for counts, size in (((2, 1), 2), ((0, 0), 2), ((3, 2), 16), ((16, 3), 16),
+                         ((16, 17), 32), ((33, 2), 32)):
         out, (slot,) = jax.jit(lambda a, c=counts: resting.on_used(fn, sets(c), [w], a))(
             2.0)
         assert float(out) == 2.0 * size, (counts, out)
-        assert slot.shape == (30,)
-        want = np.where(np.arange(30) < counts[0], np.arange(30.0) + 2.0, 0.0)
+        assert slot.shape == (32,)
+        want = np.where(np.arange(32) < min(counts[0], 32), np.arange(32.0) + 2.0, 0.0)
         np.testing.assert_array_equal(np.asarray(slot), want)
-    _, d = jax.jvp(lambda a: resting.on_used(fn, sets((3, 3)), [w], a)[0], (2.0,), (1.0,))
-    assert float(d) == 30.0
-    monkeypatch.setattr(resting, "HALF_FROM", 31)
-    out, _ = jax.jit(lambda a: resting.on_used(fn, sets((3, 3)), [w], a))(2.0)
-    assert float(out) == 60.0
+    _, d = jax.jvp(lambda a: resting.on_used(fn, sets((1, 1)), [w], a)[0], (2.0,), (1.0,))
+    assert float(d) == 32.0
+    monkeypatch.setattr(broad, "PREFIX_FROM", 33)
+    out, _ = jax.jit(lambda a: resting.on_used(fn, sets((1, 1)), [w], a))(2.0)
+    assert float(out) == 64.0
 
 
-def test_touching_set_halves_give_the_whole_sets_results(monkeypatch):
+def test_touching_set_prefixes_give_the_whole_sets_results(monkeypatch):
     """12 spheres dropped into a bin (the ``pile`` fixture's) settle, their touching
-    sets in a buffer of 30 slots: at most 15 touching pairs for the first ~300
-    steps, more than 15 later. With HALF_FROM at 1 the step works on the sets' first
-    15 slots while they fit and on all 30 after (resting.on_used). Along the
-    trajectory, each step, from the same state, gives the same event counts as the
-    step without halves (HALF_FROM above the buffer), exactly, and the same state,
-    tallies and forward-mode derivatives in the friction coefficient f (whole sets
-    when differentiated) to rounding. Step by step, not over a rollout: a bouncing
-    pile is chaotic, and the rollouts of two XLA programs of the same arithmetic
-    part after a few hundred steps (each program's own rounding; 600-step rollouts
-    of the one whole-set step gave 5297 to 5633 pair events as the program around
-    it changed)."""
-    from jaxcoh import resting
+    sets in a buffer of 30 slots: none or one touching pair while they fall, at
+    most 15 for the first ~300 steps, more later. With PREFIX_FROM at 1 the step
+    works on the sets' first 1 or 15 slots while they fit and on all 30 after
+    (resting.on_used). Along the trajectory, each step, from the same state, gives
+    the same event counts as the step without prefixes (PREFIX_FROM above the
+    buffer), exactly, and the same state, tallies and forward-mode derivatives in
+    the friction coefficient f (whole sets when differentiated) to rounding. Step
+    by step, not over a rollout: a bouncing pile is chaotic, and the rollouts of two
+    XLA programs of the same arithmetic part after a few hundred steps (each
+    program's own rounding; 600-step rollouts of the one whole-set step gave 5297 to
+    5633 pair events as the program around it changed)."""
+    from jaxcoh import broad
 
     n, r = 12, 0.01
     cfg = jc.Config(dim=2, box=(0.13, 0.5), dt=1e-3, capacity=n, drag="none",
@@ -341,9 +345,11 @@ def test_touching_set_halves_give_the_whole_sets_results(monkeypatch):
                      (k // 3)] for k in range(n)])
     s = jc.init_state(cfg, p, pos, r)
     lst = jc.allocate(cfg, s)
+    monkeypatch.setattr(broad, "PREFIX_FROM", 1)
+    assert broad.prefixes(30) == (1, 15)
 
-    def steps(half_from):
-        monkeypatch.setattr(resting, "HALF_FROM", half_from)
+    def steps(prefix_from):
+        monkeypatch.setattr(broad, "PREFIX_FROM", prefix_from)
         step = jc.make_step(cfg)
         forward = compiling.jit(lambda s, lst: step(p, s, lst))
 
@@ -353,7 +359,7 @@ def test_touching_set_halves_give_the_whole_sets_results(monkeypatch):
 
         tangent = compiling.jit(lambda s: jax.jvp(lambda f: moved(f, s), (p.friction,),
                                                   (1.0,))[1])
-        forward(s, lst), tangent(s)  # both compiled under this HALF_FROM
+        forward(s, lst), tangent(s)  # both compiled under this PREFIX_FROM
         return forward, tangent
 
     (f1, t1), (f0, t0) = steps(1), steps(10**9)
@@ -376,7 +382,9 @@ def test_touching_set_halves_give_the_whole_sets_results(monkeypatch):
         touching.append(int(i0.contacts))
         s = s0
     touching = np.asarray(touching)
-    assert touching[:300].max() <= 15 < touching.max() <= 30, touching  # both ran
+    # Every prefix ran, and the whole sets.
+    assert np.any(touching <= 1) and np.any((touching > 1) & (touching <= 15)), touching
+    assert touching[:300].max() <= 15 < touching.max() <= 30, touching
     assert derivatives > 0
     assert int(i0.pair_resting) > 0 or int(i0.wall_resting) > 0
 
