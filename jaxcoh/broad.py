@@ -42,6 +42,14 @@ class Pairs:
     def overflow(self) -> jax.Array:
         return self.count > self.size
 
+    def padded(self, size: int) -> Pairs:
+        """The set in ``size`` slots (empty slots (0, 0), not valid, appended)."""
+        pad = size - self.size
+        if pad <= 0:
+            return self
+        return Pairs(i=jnp.pad(self.i, (0, pad)), j=jnp.pad(self.j, (0, pad)),
+                     valid=jnp.pad(self.valid, (0, pad)), count=self.count)
+
     def head(self, k: int) -> Pairs:
         """The first ``k`` slots (the whole set while the count fits in them: the
         set is compacted); ``count`` stays the set's."""
@@ -294,7 +302,8 @@ def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
             pi, pj = c.i, c.j
             gap = contact.safe_norm(xs[pj] - xs[pi]) - radius[pi] - radius[pj]
             ok = c.valid & alive[pi] & alive[pj] & (gap <= s)
-            return compact(ok, pi, pj, size)
+            # At most k of the tested pairs touch: k slots hold them all.
+            return compact(ok, pi, pj, min(k, size)).padded(size)
         return test
 
     if cand.size <= 2 * PAGE:

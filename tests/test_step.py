@@ -184,7 +184,8 @@ def test_touching_set_is_every_close_candidate_in_order(count, prefix_from, monk
     PREFIX_FROM slots (300 here) with at most half the buffer's, only its first half
     (65, 150; its sixteenth is below PAGE); else the whole buffer: all give NumPy's
     set. The slack is given per pair (a function of the tested pairs) or as an
-    array for the whole buffer."""
+    array for the whole buffer; the set's buffer holds 32, 2 or 200 slots (200:
+    more than a prefix tests, whose touching pairs fill its first slots)."""
     from jaxcoh import broad
 
     if prefix_from is not None:
@@ -209,7 +210,8 @@ def test_touching_set_is_every_close_candidate_in_order(count, prefix_from, monk
     def per_pair(c):  # the tested pairs are the buffer's first slots
         return jnp.asarray(slack)[:c.i.shape[0]]
 
-    for k, sl in ((32, per_pair), (32, jnp.asarray(slack)), (2, per_pair)):
+    for k, sl in ((32, per_pair), (32, jnp.asarray(slack)), (2, per_pair),
+                  (200, per_pair)):
         got = jax.jit(lambda x, al, sl=sl, k=k: broad.touching(
             cand, x, jnp.asarray(r), al, sl, k))(jnp.asarray(x), jnp.asarray(alive))
         assert int(got.count) == want.size
