@@ -5,7 +5,8 @@ candidate pair's time of impact (:mod:`jaxcoh.toi`) on the in-step paths
 (:mod:`jaxcoh.flight`); the events earliest for both bodies are accepted
 (:mod:`jaxcoh.schedule`); their impulses (:mod:`jaxcoh.response`) are applied and the
 bodies fly on from the time of impact. A body reads its new values from the one event
-it is in (a gather per field); merge arithmetic runs only when a pair merges, and the
+it is in (a gather per field; on pages, the page's accepted events write their bodies'
+values); merge arithmetic runs only when a pair merges, and the
 pair response only when a pair event was accepted. :func:`run_rounds` repeats rounds
 and skips the rest once a round accepts nothing (nothing changed, so nothing new can
 be found). :func:`rounds`, what the step calls, works on the pages of a large
