@@ -82,8 +82,8 @@ def first_true(mask, size: int):
     def every_slot(cs):
         def first(k):
             sel = search(cs, jnp.arange(1, k + 1, dtype=jnp.int32))
-            return jnp.concatenate([jnp.where(sel < n, sel, 0),
-                                    jnp.zeros((size - k,), jnp.int32)])
+            sel = jnp.where(sel < n, sel, 0)
+            return sel if k == size else jnp.pad(sel, (0, size - k))
 
         # The slots past the count hold 0: only the first prefix of the slots that
         # the count fits in is searched for.
