@@ -338,15 +338,7 @@ def test_touching_set_prefixes_give_the_whole_sets_results(monkeypatch):
     5633 pair events as the program around it changed)."""
     from jaxcoh import broad
 
-    n, r = 12, 0.01
-    cfg = jc.Config(dim=2, box=(0.13, 0.5), dt=1e-3, capacity=n, drag="none",
-                    cohesion="none", criterion="none", contact_capacity=30)
-    p = no_fluid(restitution=0.5, friction=0.3)
-    rng = np.random.default_rng(0)
-    pos = np.array([[0.02 + 0.03 * (k % 3) + 0.002 * rng.random(), 0.03 + 0.025 *
-                     (k // 3)] for k in range(n)])
-    s = jc.init_state(cfg, p, pos, r)
-    lst = jc.allocate(cfg, s)
+    cfg, p, s, lst, _ = _dropped_pile(contact_capacity=30)
     monkeypatch.setattr(broad, "PREFIX_FROM", 1)
     assert broad.prefixes(30) == (1, 15)
 
@@ -625,19 +617,25 @@ def test_stack_rests_without_sinking(depth):
     assert int(tot.status) == 0
 
 
-@pytest.fixture(scope="module")
-def pile():
-    """12 spheres dropped into a 2-D bin (e = 0.5) settle for 2000 steps, then rest
-    for 5 x 2000 more; the state after settling and the end of every rest chunk."""
+def _dropped_pile(**config_kw):
+    """(config, params, state, list, r): 12 spheres of r = 1 cm over a 2-D bin 13 cm
+    wide, in 4 rows of 3 (e = 0.5, f = 0.3, dt = 1 ms, no fluid, no cohesion)."""
     n, r = 12, 0.01
     cfg = jc.Config(dim=2, box=(0.13, 0.5), dt=1e-3, capacity=n, drag="none",
-                    cohesion="none", criterion="none")
+                    cohesion="none", criterion="none", **config_kw)
     p = no_fluid(restitution=0.5, friction=0.3)
     rng = np.random.default_rng(0)
     pos = np.array([[0.02 + 0.03 * (k % 3) + 0.002 * rng.random(), 0.03 + 0.025 *
                      (k // 3)] for k in range(n)])
     st = jc.init_state(cfg, p, pos, r)
-    lst = jc.allocate(cfg, st)
+    return cfg, p, st, jc.allocate(cfg, st), r
+
+
+@pytest.fixture(scope="module")
+def pile():
+    """12 spheres dropped into a 2-D bin (e = 0.5) settle for 2000 steps, then rest
+    for 5 x 2000 more; the state after settling and the end of every rest chunk."""
+    cfg, p, st, lst, r = _dropped_pile()
     f = compiled_rollout(cfg, 2000)
     s, _, _ = f(p, st, lst)
     settled = s
