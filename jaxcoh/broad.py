@@ -118,6 +118,11 @@ def first_true(mask, size: int):
 
 #: Entries of a block of :func:`first_true` and :func:`running_count`.
 BLOCK = 16
+#: :func:`first_true` searches the blocks first from masks of this many entries.
+FEW_FROM = 4096
+#: ... and fills this many slots that way while the mask holds at most as many.
+PAGE = 64
+
 #: Sets of at least this many slots are worked on in their first sixteenth or
 #: first half while their count fits in it (:func:`prefixes`).
 PREFIX_FROM = 1024
@@ -142,10 +147,6 @@ def prefix_index(count, sizes):
     """The index of the first of ``sizes`` (ascending) that ``count`` fits in, or
     ``len(sizes)`` when it fits in none (traced)."""
     return sum((count > k).astype(jnp.int32) for k in sizes)
-#: :func:`first_true` searches the blocks first from masks of this many entries.
-FEW_FROM = 4096
-#: ... and fills this many slots that way while the mask holds at most as many.
-PAGE = 64
 
 
 def _blocks(m):
@@ -308,7 +309,6 @@ def touching(cand: Pairs, x, radius, alive, slack, size: int) -> Pairs:
 
     if cand.size <= 2 * PAGE:
         return on(cand.size)(None)
-    sizes = tuple(k for k in prefixes(cand.size) if k > PAGE)
-    sizes = (PAGE,) + sizes
+    sizes = (PAGE,) + tuple(k for k in prefixes(cand.size) if k > PAGE)
     return jax.lax.switch(prefix_index(cand.count, sizes),
                           [on(k) for k in sizes + (cand.size,)], None)
