@@ -461,7 +461,12 @@ def host_particles(config, density, position, radius, velocity=None, spin=None,
 
 
 def _worst_overlap(pos, rad):
-    """(i, j, gap) of the pair with the smallest surface gap, via a grid (fast)."""
+    """(i, j, gap) of the pair with the smallest surface gap among the pairs closer
+    than 2 r_max (only they can overlap); (-1, -1, inf) when there is none.
+
+    Above 2000 bodies the pairs come from scipy's k-d tree (``query_pairs``, compiled
+    code; scipy is a dependency of jax's own). The cell-grid loop in Python it
+    replaces took ~100 us a body: 11 s for 1e5 bodies, 100 s for 1e6."""
     n = len(pos)
     if n < 2:
         return -1, -1, np.inf
@@ -472,32 +477,15 @@ def _worst_overlap(pos, rad):
         k = int(np.argmin(gap))
         i, j = divmod(k, n)
         return i, j, float(gap[i, j])
-    # Cell grid: bucket centres by cells of size 2 r_max; compare neighbouring cells.
-    cell = 2 * rad.max()
-    keys = np.floor(pos / cell).astype(np.int64)
-    order = np.lexsort(keys.T[::-1])
-    best = (-1, -1, np.inf)
-    buckets: dict[tuple, list[int]] = {}
-    for idx in order:
-        buckets.setdefault(tuple(keys[idx]), []).append(int(idx))
-    dim = pos.shape[1]
-    offsets = np.array(np.meshgrid(*[[-1, 0, 1]] * dim)).reshape(dim, -1).T
-    for key, members in buckets.items():
-        a = np.asarray(members)
-        others = []
-        for off in offsets:
-            nb = buckets.get(tuple(np.asarray(key) + off))
-            if nb is not None:
-                others.extend(nb)
-        b = np.asarray(others)
-        d = np.linalg.norm(pos[a][:, None] - pos[b][None], axis=-1)
-        gap = d - rad[a][:, None] - rad[b][None]
-        gap[a[:, None] == b[None]] = np.inf
-        k = int(np.argmin(gap))
-        ii, jj = divmod(k, len(b))
-        if gap[ii, jj] < best[2]:
-            best = (int(a[ii]), int(b[jj]), float(gap[ii, jj]))
-    return best
+    from scipy.spatial import cKDTree
+
+    pairs = cKDTree(pos).query_pairs(2.0 * float(rad.max()), output_type="ndarray")
+    if not len(pairs):
+        return -1, -1, np.inf
+    i, j = pairs[:, 0], pairs[:, 1]
+    gap = np.linalg.norm(pos[i] - pos[j], axis=-1) - rad[i] - rad[j]
+    k = int(np.argmin(gap))
+    return int(i[k]), int(j[k]), float(gap[k])
 
 
 def _positive(name, value, unit):

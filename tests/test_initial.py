@@ -205,3 +205,27 @@ def test_particle_csv_bad_cells_are_named(tmp_path):
     q.write_bytes(b"not a zip file")
     with pytest.raises(jc.ConfigError, match="not a readable .npz"):
         initial.from_file(q)
+
+
+def test_overlap_check_of_a_large_start_finds_the_planted_pair():
+    """Above 2000 bodies (the k-d tree path): a 5000-body polydisperse start with one
+    body moved to overlap another by 1e-7 m. The worst pair is that one, its gap
+    -1e-7 m (the closed form: the centres r_i + r_j - 1e-7 apart), and init_state
+    names both; without the planted pair no gap is negative."""
+    import jaxcoh as jc
+    from jaxcoh.state import _worst_overlap
+
+    r = initial.lognormal(5000, 1e-6, 1.5, rng=1, d_max=3e-6)
+    box = [1e-3, 1e-3]
+    pos = initial.place(r, box, rng=1, method="lattice")
+    assert _worst_overlap(pos, r)[2] >= 0
+    a, b = 17, 4000
+    pos = pos.copy()
+    pos[a] = pos[b] + np.array([r[a] + r[b] - 1e-7, 0.0])
+    i, j, gap = _worst_overlap(pos, r)
+    assert {i, j} == {a, b}
+    np.testing.assert_allclose(gap, -1e-7, rtol=1e-6)
+    cfg = jc.Config(dim=2, box=tuple(box), dt=1e-6, capacity=5000)
+    named = f"particles ({a} and {b}|{b} and {a}) overlap"
+    with pytest.raises(jc.ConfigError, match=named):
+        jc.init_state(cfg, jc.Params.tio2(2), pos, r)
