@@ -28,6 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcoh.config import Config
+from jaxcoh.errors import ConfigError
 from jaxcoh.state import ParticleState
 
 
@@ -230,6 +231,8 @@ def allocate(
     rebuild = None if all_pairs else _neighbor_fn(
         tuple(box.tolist()), cutoff + skin, 0.0, mult, use_cells,
         str(state.position.dtype)).update
+    _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_cells,
+                        all_pairs)
     with jax_md_quiet():
         nl = fn.allocate(state.position, extra_capacity=extra_capacity)
     # jax-md builds a fresh cell-list closure per allocation; reuse one per setting
@@ -243,6 +246,60 @@ def allocate(
 
 
 _CELL_FNS: dict = {}
+
+#: The most entries an int32 index reaches: jax-md numbers the rebuild's candidate
+#: pairs with one (``prune_cell_list_sparse``'s cumulative sum).
+INDEX_MAX = 2**31 - 1
+
+
+def rebuild_candidates(config: Config, state: ParticleState, radius: float, mult: float,
+                       extra_capacity: int, use_cells: bool) -> tuple[int, int]:
+    """``(entries, per_body)``: the candidate pairs jax-md's rebuild of a list of radius
+    ``radius`` (cutoff + skin) passes over, and of them each body's (host).
+
+    With cells, each body is tried against every slot of the 3^dim cells around its
+    own: per_body = 3^dim x cell capacity, the capacity being the fullest cell's
+    count at ``radius``-sized cells times ``mult``, plus ``extra_capacity`` (jax-md's
+    ``cell_list.allocate``). Without cells, against every slot: per_body = capacity.
+    The rebuild holds several int32 arrays of ``entries`` (4 bytes an entry each)."""
+    n = config.capacity
+    if not use_cells:
+        return n * n, n
+    # jax-md's count_cell_filling, in numpy (no program to compile): cells of at least
+    # ``radius``, a body's cell from its position in the positions' own precision.
+    x = np.asarray(state.position)
+    box = np.asarray(config.box, dtype=np.float64)
+    side = np.floor(box / radius)
+    cell = (box / side).astype(x.dtype)
+    k = np.mod((x / cell).astype(np.int64), side.astype(np.int64))
+    flat = np.ravel_multi_index(tuple(k.T), tuple(side.astype(np.int64)))
+    fullest = int(np.bincount(flat).max())
+    per_body = 3**config.dim * (int(fullest * mult) + extra_capacity)
+    return n * per_body, per_body
+
+
+def _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_cells,
+                        all_pairs):
+    """A :class:`ConfigError` naming the sizes where jax-md's rebuild of this list
+    would number more candidate pairs than an int32 index holds (it would fail with
+    an ``OverflowError`` deep in jax-md, after minutes, or run out of memory)."""
+    if all_pairs:
+        return
+    entries, per_body = rebuild_candidates(config, state, cutoff + skin, mult,
+                                           extra_capacity, use_cells)
+    if entries <= INDEX_MAX:
+        return
+    how = (f"{3**config.dim} cells of up to {per_body // 3**config.dim} bodies each"
+           if use_cells else "every slot (no cell list: fewer than 3 cells a side)")
+    raise ConfigError(
+        f"the neighbour list of {config.capacity} bodies cannot be built: its rebuild "
+        f"tries each body against {how}, {config.capacity} x {per_body} = "
+        f"{entries:.3g} candidate pairs, more than the {INDEX_MAX} an int32 index "
+        f"holds (and several int32 arrays of that length, {4e-9 * entries:.0f} GB "
+        f"each). The list radius is cutoff + skin = {cutoff:.3g} + {skin:.3g} m; the "
+        f"cutoff covers 2 r_max 2^(1/3) plus 6 v_max dt (neighbors.required_cutoff). "
+        f"Shorten it (a smaller dt, or config.skin / config.cutoff), or split the "
+        f"bodies over several boxes (an ensemble).")
 SMALL = 64
 #: The default skin, as a fraction of the cutoff (:func:`default_skin`): 0.5, and 1.0
 #: from :data:`LARGE` slots up.

@@ -200,3 +200,53 @@ def test_readme_reference_and_top_level_cases_are_in_sync():
     for name in scenarios.builtin_names():
         shipped = (root / "jaxcoh" / "cases" / f"{name}.toml").read_text()
         assert (root / "cases" / f"{name}.toml").read_text() == shipped, name
+
+
+def _gas(n, dim, box, seed=0):
+    from jaxcoh import initial
+
+    rng = np.random.default_rng(seed)
+    cfg = jc.Config(dim=dim, box=(box,) * dim, dt=1e-6, capacity=n)
+    p = jc.Params.tio2(dim)
+    r = np.full(n, 0.5e-6)
+    pos = initial.place(r, cfg.box, rng, method="random")
+    return cfg, jc.init_state(cfg, p, pos, r, velocity=rng.normal(0, 0.05, (n, dim)))
+
+
+def test_a_list_too_large_for_int32_indices_is_a_config_error(monkeypatch):
+    """jax-md's rebuild tries each body against every slot of the 3^dim cells around
+    it (cell capacity: the fullest cell times the capacity multiplier, plus the extra
+    per-body slot) and numbers those candidates with an int32 cumulative sum: past
+    2^31 - 1 (a 1e6-body 3-D box of the reference case: 7.3e9) jax-md fails with an
+    OverflowError after minutes. jaxcoh's count of them equals what jax-md allocates,
+    and a list whose count is over the limit is refused up front, with the sizes."""
+    from jaxcoh import neighbors
+
+    cfg, st = _gas(400, 3, 4e-5)
+    lst = jc.allocate(cfg, st)
+    assert lst.nl.cell_list_fn is not None  # a cell list, 3^3 cells a body
+    entries, per_body = neighbors.rebuild_candidates(
+        cfg, st, lst.cutoff + lst.skin, cfg.neighbor_capacity_multiplier, 1, True)
+    assert per_body == 27 * lst.nl.cell_list_capacity and entries == 400 * per_body
+    monkeypatch.setattr(neighbors, "INDEX_MAX", entries)
+    jc.allocate(cfg, st)  # at the limit: built
+    monkeypatch.setattr(neighbors, "INDEX_MAX", entries - 1)
+    with pytest.raises(jc.ConfigError) as info:
+        jc.allocate(cfg, st)
+    text = str(info.value)
+    assert f"400 x {per_body} = {entries:.3g} candidate pairs" in text, text
+    assert f"27 cells of up to {lst.nl.cell_list_capacity} bodies" in text, text
+    assert f"{entries - 1}" in text and "smaller dt" in text, text
+
+
+def test_a_list_without_cells_counts_every_slot(monkeypatch):
+    """Without a cell list (fewer than 3 cells a side here) each body is tried
+    against every slot: N^2 candidates."""
+    from jaxcoh import neighbors
+
+    cfg, st = _gas(100, 2, 2e-5)
+    lst = jc.allocate(cfg, st)
+    assert lst.nl.cell_list_fn is None and not lst.all_pairs
+    monkeypatch.setattr(neighbors, "INDEX_MAX", 100 * 100 - 1)
+    with pytest.raises(jc.ConfigError, match=r"every slot .* 100 x 100 = 1e\+04"):
+        jc.allocate(cfg, st)
