@@ -633,12 +633,17 @@ def _slope(ns, ts):
     return float(np.polyfit(logn, np.log(np.asarray(ts)), 1)[0])
 
 
-def benchmark(quick=False, scaling=None, repeats=3, log=print, sizes=None):
+def benchmark(quick=False, scaling=None, repeats=3, log=print, sizes=None,
+              scaling_steps=10):
     """Cost per step of the seed loop and of jaxcoh on the same 3-D case.
 
     Both sides are measured directly (no extrapolation): the seed loop for 1 step at
     N >= 1000 and 2 below, jaxcoh as the median of ``repeats`` k-step scans.
-    ``scaling``: extra jaxcoh-only sizes for its exponent (full mode: 1e3 .. 1e6).
+    ``scaling``: extra jaxcoh-only sizes for its exponent (full mode: 1e3 .. 1e6),
+    each the same ``scaling_steps`` steps from the same kind of start, so that every
+    size pays the same start transient and list rebuilds (a k that fell with N, 2
+    steps at 1e5, timed the first steps alone there: no rebuild yet); a size whose
+    neighbour list jax-md cannot build is reported as refused, never extrapolated.
     ``sizes``: the side-by-side sizes (default: up to 2000 in quick mode, 5000 in
     full mode).
     """
@@ -678,16 +683,30 @@ def benchmark(quick=False, scaling=None, repeats=3, log=print, sizes=None):
                                                [c["jaxcoh_s_per_step"] for c in big])
         out["exponent_range_ge_1e3"] = [min(nb), max(nb)]
     if scaling:
-        rows = []
+        import jaxcoh as jc
+
+        rows, refused = [], []
         for n in scaling:
-            t_jc, comp, info = jaxcoh_time_per_step(
-                n, repeats=repeats, k=int(max(2, min(100, 2e5 // n))))
+            try:
+                t_jc, comp, info = jaxcoh_time_per_step(n, repeats=repeats,
+                                                        k=scaling_steps)
+            except jc.ConfigError as err:  # a list jax-md cannot build (int32 indices)
+                refused.append(dict(N=n, error=str(err)))
+                log(f"jaxcoh scaling N={n}: refused: {err}")
+                continue
             rows.append(dict(N=n, jaxcoh_s_per_step=t_jc, jaxcoh_compile_s=comp,
                              jaxcoh=info))
             log(f"jaxcoh scaling N={n}: {t_jc:.4g} s/step {info}")
         out["jaxcoh_scaling"] = rows
-        out["exponent_jaxcoh_1e3_1e6"] = _slope([r["N"] for r in rows],
-                                                [r["jaxcoh_s_per_step"] for r in rows])
+        out["jaxcoh_scaling_refused"] = refused
+        out["scaling_steps"] = scaling_steps
+        ns, ts = [r["N"] for r in rows], [r["jaxcoh_s_per_step"] for r in rows]
+        if len(rows) >= 2:
+            out["exponent_jaxcoh_scaling"] = _slope(ns, ts)
+            # each pair of neighbouring sizes: the local slope the target bounds
+            out["local_slopes"] = [
+                dict(N=[ns[k], ns[k + 1]], slope=_slope(ns[k:k + 2], ts[k:k + 2]))
+                for k in range(len(ns) - 1)]
         out["scaling_range"] = [min(scaling), max(scaling)]
     return out
 
@@ -707,6 +726,8 @@ def main(argv=None):
                    help="comma list of N for the side-by-side cases")
     p.add_argument("--scaling", default=None,
                    help="comma list of N for jaxcoh-only scaling ('' for none)")
+    p.add_argument("--scaling-steps", type=int, default=10,
+                   help="steps per timed call at every scaling size")
     args = p.parse_args(argv)
     if args.demo:
         _demo()
@@ -726,7 +747,7 @@ def main(argv=None):
     scaling = ints(args.scaling) if args.scaling is not None else None
     t0 = time.perf_counter()
     out = benchmark(quick=args.quick, repeats=args.repeats, log=log, sizes=sizes,
-                    scaling=scaling)
+                    scaling=scaling, scaling_steps=args.scaling_steps)
     out["machine"] = tp.machine_info()
     out["float"] = "float64" if jax.config.jax_enable_x64 else "float32"
     out["quick"] = args.quick

@@ -115,12 +115,13 @@ def plots():
                   label=f"seed loop (NumPy), slope {rs['exponent_seed']:.2f}")
         ax.loglog(n, [c["jaxcoh_s_per_step"] for c in rs["cases"]], "s-",
                   label=f"jaxcoh, slope {rs['exponent_jaxcoh']:.2f}")
-        if rs.get("jaxcoh_scaling"):
+        slope = rs.get("exponent_jaxcoh_scaling", rs.get("exponent_jaxcoh_1e3_1e6"))
+        if rs.get("jaxcoh_scaling") and slope is not None:
             sc = rs["jaxcoh_scaling"]
             lo, hi = min(r["N"] for r in sc), max(r["N"] for r in sc)
             ax.loglog([r["N"] for r in sc], [r["jaxcoh_s_per_step"] for r in sc],
                       "s:", label=f"jaxcoh alone {lo:.0e}..{hi:.0e}, slope "
-                      f"{rs['exponent_jaxcoh_1e3_1e6']:.2f}")
+                      f"{slope:.2f}")
         ax.set_xlabel("N particles")
         ax.set_ylabel("wall s per step")
         ax.set_title("Seed algorithm vs jaxcoh (3-D, same dt)")
@@ -169,11 +170,16 @@ def markdown():
                 for c in rs["cases"]]
         out.append(f"\nexponents: seed {rs['exponent_seed']:.2f}, jaxcoh "
                    f"{rs['exponent_jaxcoh']:.2f}\n")
-        if rs.get("jaxcoh_scaling"):
+        slope = rs.get("exponent_jaxcoh_scaling", rs.get("exponent_jaxcoh_1e3_1e6"))
+        if rs.get("jaxcoh_scaling") and slope is not None:
             out += ["| N (jaxcoh alone) | jaxcoh s/step |", "|---|---|"]
             out += [f"| {r['N']} | {r['jaxcoh_s_per_step']:.3g} |"
                     for r in rs["jaxcoh_scaling"]]
-            out.append(f"\njaxcoh exponent {rs['exponent_jaxcoh_1e3_1e6']:.2f}\n")
+            out.append(f"\njaxcoh exponent {slope:.2f}\n")
+            out += [f"local slope {a['N'][0]}..{a['N'][1]}: {a['slope']:.2f}"
+                    for a in rs.get("local_slopes", [])]
+            out += [f"N = {r['N']} refused: {r['error']}"
+                    for r in rs.get("jaxcoh_scaling_refused", [])]
     vl = _load("vs_lammps")
     if vl and vl.get("cases"):
         out += ["| N | LAMMPS dt | jaxcoh dt | LAMMPS psps | jaxcoh psps | "
