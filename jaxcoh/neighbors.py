@@ -282,7 +282,8 @@ def _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_c
                         all_pairs):
     """A :class:`ConfigError` naming the sizes where jax-md's rebuild of this list
     would number more candidate pairs than an int32 index holds (it would fail with
-    an ``OverflowError`` deep in jax-md, after minutes, or run out of memory)."""
+    an ``OverflowError`` deep in jax-md, 20 s into the allocation of 1e6 bodies, or
+    run out of memory)."""
     if all_pairs:
         return
     entries, per_body = rebuild_candidates(config, state, cutoff + skin, mult,

@@ -218,8 +218,9 @@ def test_a_list_too_large_for_int32_indices_is_a_config_error(monkeypatch):
     it (cell capacity: the fullest cell times the capacity multiplier, plus the extra
     per-body slot) and numbers those candidates with an int32 cumulative sum: past
     2^31 - 1 (a 1e6-body 3-D box of the reference case: 7.3e9) jax-md fails with an
-    OverflowError after minutes. jaxcoh's count of them equals what jax-md allocates,
-    and a list whose count is over the limit is refused up front, with the sizes."""
+    OverflowError 20 s into the allocation. jaxcoh's count of them equals what jax-md
+    allocates, and a list whose count is over the limit is refused up front, with the
+    sizes."""
     from jaxcoh import neighbors
 
     cfg, st = _gas(400, 3, 4e-5)
