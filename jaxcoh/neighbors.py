@@ -291,7 +291,7 @@ def _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_c
     if entries <= INDEX_MAX:
         return
     how = (f"{3**config.dim} cells of up to {per_body // 3**config.dim} bodies each"
-           if use_cells else "every slot (no cell list: fewer than 3 cells a side)")
+           if use_cells else "every slot (no cell list)")
     raise ConfigError(
         f"the neighbour list of {config.capacity} bodies cannot be built: its rebuild "
         f"tries each body against {how}, {config.capacity} x {per_body} = "

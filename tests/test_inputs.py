@@ -241,8 +241,9 @@ def test_a_list_too_large_for_int32_indices_is_a_config_error(monkeypatch):
 
 
 def test_a_list_without_cells_counts_every_slot(monkeypatch):
-    """Without a cell list (fewer than 3 cells a side here) each body is tried
-    against every slot: N^2 candidates."""
+    """Without a cell list (at most 256 slots here; also fewer than 3 cells a side,
+    or more than ~8 cells a slot) each body is tried against every slot: N^2
+    candidates."""
     from jaxcoh import neighbors
 
     cfg, st = _gas(100, 2, 2e-5)
