@@ -304,17 +304,24 @@ def _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_c
 SMALL = 64
 #: The default skin, as a fraction of the cutoff (:func:`default_skin`): 0.5, and 1.0
 #: from :data:`LARGE` slots up.
-SKIN, SKIN_LARGE, LARGE = 0.5, 1.0, 4096
+SKIN, SKIN_LARGE, LARGE = 0.5, 1.0, 32768
 
 
 def default_skin(config: Config, cutoff: float) -> float:
     """The skin (m) when none is given: half the cutoff, or the whole cutoff from
-    :data:`LARGE` slots up.
+    :data:`LARGE` (2^15) slots up.
 
     A larger skin lists more pairs (the broad phase passes over them every step) and
-    rebuilds less often. Measured side by side (benchmarks/README.md, float32, 2 CPU
-    cores): at N = 1e4 the whole cutoff made the step 20 % (2-D) and 36 % (3-D)
-    faster, at N = 1e3 (2-D) 5 % slower, and the 300-body demo 8 % slower.
+    rebuilds less often (a rebuild passes over 3^dim cells of the list radius for
+    every body). The switch was at 4096 slots until 2026-12-23, chosen on
+    ``throughput.py``'s start lists when the step cost 2-3x what it costs now.
+    Measured again side by side (benchmarks/README.md; float32, 2-core CPU, medians
+    of 5 alternated calls, ms a step, half / whole cutoff): at N = 1e4, 100 steps a
+    call, ``throughput.py``'s 3-D case 11.6 / 16.8 and 2-D case 3.70 / 4.47 (lists
+    regrown keeping the fraction), ``reference_seed.py``'s 3-D case 16.4 / 31.2
+    (no rebuild in the first 300 steps with half the cutoff); at N = 1e5, 30 steps,
+    the reference case 416 / 343 (one rebuild with half the cutoff, none with the
+    whole). 2^15 lies between the two sizes measured; it is not an optimum.
     """
     return (SKIN_LARGE if config.capacity >= LARGE else SKIN) * cutoff
 

@@ -9,6 +9,7 @@ import base64
 import sys
 from pathlib import Path
 
+import jax
 import pytest
 
 nbformat = pytest.importorskip("nbformat")
@@ -51,7 +52,8 @@ def test_notebook_executes_quick(key, name, monkeypatch):
     if not _kernel_ok():
         pytest.fail("no 'python3' kernelspec visible from this interpreter")
     monkeypatch.setenv("JAXCOH_NOTEBOOK_QUICK", "1")
-    monkeypatch.setenv("JAXCOH_JAX_CACHE", str(ROOT / ".pytest_cache" / "jax"))
+    # the suite's own compilation cache (conftest; JAXCOH_TEST_JAX_CACHE moves it)
+    monkeypatch.setenv("JAXCOH_JAX_CACHE", str(jax.config.jax_compilation_cache_dir))
     monkeypatch.setenv("MPLBACKEND", "module://matplotlib_inline.backend_inline")
     nb = build.make(key)
     # the kernel must be this interpreter's (the venv's) python

@@ -93,25 +93,31 @@ def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
     np.testing.assert_array_equal(np.asarray(out.nl.reference_position), pos)
 
 
-def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above():
-    """neighbors.default_skin: half the cutoff below ``LARGE`` slots, the whole cutoff
-    from there on, for a single list and for an ensemble's lists alike; a skin the
-    config names is kept."""
+def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above(monkeypatch):
+    """neighbors.default_skin: half the cutoff below ``LARGE`` slots (2^15; 4096, the
+    old switch, now gets half), the whole cutoff from there on, for a single list
+    and for an ensemble's lists alike (the lists built with ``LARGE`` moved down to
+    4096: 2^15 bodies would cost the suite their placement); a skin the config
+    names is kept."""
     from jaxcoh import ensemble
 
-    for n in (nb.LARGE - 1, nb.LARGE):
-        box = (0.02, 0.02)
-        r = np.full(n, 2e-5)
-        cfg = jc.Config(dim=2, box=box, dt=1e-4, capacity=n)
-        p = jc.Params.tio2(2)
-        st = jc.init_state(cfg, p, initial.place(r, box, rng=1), r)
-        want = (1.0 if n >= nb.LARGE else 0.5)
+    assert nb.LARGE == 2**15
+    for n, want in ((nb.LARGE - 1, 0.5), (nb.LARGE, 1.0)):
+        cfg = jc.Config(dim=3, box=(1.0,) * 3, dt=1e-4, capacity=n)
+        assert nb.default_skin(cfg, 2e-6) == pytest.approx(want * 2e-6)
+    n = 4096
+    box = (0.02, 0.02)
+    r = np.full(n, 2e-5)
+    cfg = jc.Config(dim=2, box=box, dt=1e-4, capacity=n)
+    p = jc.Params.tio2(2)
+    st = jc.init_state(cfg, p, initial.place(r, box, rng=1), r)
+    batch = jax.tree.map(lambda a: jnp.stack([a, a]), st)
+    for large, want in ((nb.LARGE, 0.5), (n, 1.0)):
+        monkeypatch.setattr(nb, "LARGE", large)
         lst = jc.allocate(cfg, st)
         assert not lst.all_pairs and lst.skin == pytest.approx(want * lst.cutoff)
-        if n >= nb.LARGE:
-            batch = jax.tree.map(lambda a: jnp.stack([a, a]), st)
-            lists = ensemble.allocate(cfg, batch)
-            assert lists.skin == pytest.approx(want * lists.cutoff)
+        lists = ensemble.allocate(cfg, batch)
+        assert lists.skin == pytest.approx(want * lists.cutoff)
         named = jc.allocate(cfg.replace(skin=0.3 * lst.cutoff), st, cutoff=lst.cutoff)
         assert named.skin == pytest.approx(0.3 * lst.cutoff)
 
