@@ -123,10 +123,18 @@ def jaxmd_runner(config, params, state, nbrs, k, dt=None, compiler_options=None)
     return go
 
 
+#: The fewest steps a timed call holds: a window long enough to hold list rebuilds on
+#: both sides. With 10 steps at N = 1e5 (the floor was 5) jax-md's list never rebuilt
+#: in the window and 2-D N = 1e5 read 0.44; over 50 steps 0.92-0.99 (jax-md 26.6
+#: -> 61.8 ms a step, jaxcoh 60.3 -> 62.3; benchmarks/README.md, 2026-12-23).
+MIN_STEPS = 50
+
+
 def steps_for(n, quick):
-    """Steps per timed call: enough work per call to swamp dispatch overhead."""
+    """Steps per timed call: enough work per call to swamp dispatch overhead, and at
+    least :data:`MIN_STEPS`."""
     target = 3e5 if quick else 1e6  # particle-steps per call
-    return int(max(5, min(200, target // n)))
+    return int(max(MIN_STEPS, min(200, target // n)))
 
 
 def measure_case(dim, n, quick, repeats):
