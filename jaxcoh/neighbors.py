@@ -1,11 +1,12 @@
 """Neighbour lists: the only module that touches jax-md.
 
-``allocate`` lives on the host (outside ``jit``): it sizes the cutoff and buffers.
-``Neighbors.update`` (called by the step) lives inside ``jit``; it rebuilds the jax-md
-list whenever a particle moved more than half the skin (a list of every pair is kept
-as it is). Overflow never passes
-silently: it is a status bit of the step (``Status.NEIGHBOR_OVERFLOW``), and the host
-driver reallocates and repeats the chunk.
+``allocate`` lives on the host (outside ``jit``): it sizes the cutoff and buffers
+(jax-md builds the first list). ``Neighbors.update`` (called by the step) lives inside
+``jit``; it rebuilds the list when a pair that can touch might be missing (a list of
+every pair is kept as it is). A list with cells is rebuilt by
+:func:`sorted_cells_rebuild` (the same pairs as jax-md's rebuild, 3-4x faster), one
+without by jax-md. Overflow never passes silently: it is a status bit of the step
+(``Status.NEIGHBOR_OVERFLOW``), and the host driver reallocates and repeats the chunk.
 
 The list is jax-md's ``OrderedSparse`` format (each pair once, ``idx`` of shape
 ``(2, max_pairs)``, padding entries equal to ``capacity``) over free space (the box has
@@ -93,8 +94,9 @@ class Neighbors:
       skin: the extra shell (m) beyond the cutoff: the list holds every pair within
         ``cutoff + skin`` of each other at its last build.
       all_pairs: True when the cutoff spans the whole box (every pair is listed).
-      rebuild: jax-md's update function that rebuilds unconditionally (the same list
-        radius, cell list and buffer), used by :meth:`update` with ``reach``.
+      rebuild: ``rebuild(position, nl) -> nl``, an unconditional rebuild (the same
+        list radius and buffer): :func:`sorted_cells_rebuild` for a list with cells,
+        jax-md's update function without; used by :meth:`update` with ``reach``.
     """
 
     nl: jax_md.partition.NeighborList  # noqa: F821 (jax-md is imported on use)
@@ -228,13 +230,19 @@ def allocate(
     mult = capacity_multiplier or config.neighbor_capacity_multiplier
     fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
                       str(state.position.dtype))
-    rebuild = None if all_pairs else _neighbor_fn(
-        tuple(box.tolist()), cutoff + skin, 0.0, mult, use_cells,
-        str(state.position.dtype)).update
     _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_cells,
                         all_pairs)
     with jax_md_quiet():
         nl = fn.allocate(state.position, extra_capacity=extra_capacity)
+    if all_pairs:
+        rebuild = None
+    elif use_cells:
+        rebuild = sorted_cells_rebuild(
+            tuple(box.tolist()), cutoff + skin, config.capacity, nl.max_occupancy,
+            row_capacity([state.position], box, cutoff + skin, mult, extra_capacity))
+    else:
+        rebuild = _neighbor_fn(tuple(box.tolist()), cutoff + skin, 0.0, mult, use_cells,
+                               str(state.position.dtype)).update
     # jax-md builds a fresh cell-list closure per allocation; reuse one per setting
     # so that a re-allocated list of the same shapes does not recompile the step.
     key = (fn, nl.cell_list_capacity, nl.max_occupancy)
@@ -246,6 +254,125 @@ def allocate(
 
 
 _CELL_FNS: dict = {}
+
+
+# ------------------------------------------------------- the rebuild on sorted cells
+def _cells(box, radius):
+    """Cells per side (at least 1) and their widths (m): the widest grid of cells no
+    narrower than ``radius`` (jax-md's grid for the same list radius)."""
+    box = np.asarray(box, dtype=np.float64)
+    side = np.maximum(np.floor(box / radius), 1).astype(np.int64)
+    return side, box / side
+
+
+def row_capacity(positions, box, radius: float, mult: float, extra: int) -> int:
+    """The static width of :func:`sorted_cells_rebuild`'s rows (host): the most
+    bodies in three consecutive cells along the first axis, over ``positions`` (one
+    array per list that will share the rebuild), times ``mult``, plus ``extra``."""
+    side, width = _cells(box, radius)
+    most = 1
+    for x in positions:
+        x = np.asarray(x, dtype=np.float64)
+        k = np.clip(np.floor(x / width), 0, side - 1).astype(np.int64)
+        grid = np.bincount(np.ravel_multi_index(tuple(k.T[::-1]), tuple(side[::-1])),
+                           minlength=int(np.prod(side))).reshape(tuple(side[::-1]))
+        pad = np.pad(grid, [(0, 0)] * (grid.ndim - 1) + [(1, 1)])
+        most = max(most, int((pad[..., :-2] + pad[..., 1:-1] + pad[..., 2:]).max()))
+    return int(most * mult) + int(extra)
+
+
+def _half_stencil(dim: int) -> np.ndarray:
+    """Offsets over axes 1.. of the rows of cells a body is paired with, its own row
+    first: each unordered pair of neighbouring rows once (the rows above it in the
+    slowest axis that differs), so each pair of bodies is found from one side."""
+    if dim == 2:
+        return np.array([[0], [1]])
+    return np.array([[0, 0], [1, 0], [-1, 1], [0, 1], [1, 1]])
+
+
+@functools.lru_cache(maxsize=64)
+def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: int,
+                         width: int):
+    """``rebuild(position, nl) -> nl``: jax-md's list ``nl`` rebuilt for ``position``
+    with every pair (i < j) closer than ``radius`` (the list radius), the same pairs
+    as jax-md's own rebuild of that list, in 3-4x less time (benchmarks/README.md).
+
+    The bodies are sorted by cell (cells of at least ``radius``, the first axis
+    fastest), so the bodies of three consecutive cells along the first axis are one
+    contiguous run of the sorted order. A body is paired with the bodies after it in
+    its own run and with those of the runs of the half stencil above it
+    (:func:`_half_stencil`: 2 runs in 2-D, 5 in 3-D, where jax-md's cell list tries
+    3^dim cells of its cell capacity); ``width`` (static) bounds a run
+    (:func:`row_capacity`). Then one pass compacts the pairs in the buffer's order
+    (by body in sorted order). A run longer than ``width`` sets jax-md's
+    ``CELL_LIST_OVERFLOW``, more pairs than ``max_pairs`` its
+    ``NEIGHBOR_LIST_OVERFLOW``: both are ``did_buffer_overflow``, the step's
+    ``Status.NEIGHBOR_OVERFLOW``, and the driver reallocates (with a new ``width``).
+    A centre outside the box counts in the edge cell it is nearest to, which keeps
+    every pair within ``radius`` in neighbouring cells.
+    """
+    partition, _ = jax_md_modules()
+    pec = partition.PartitionErrorCode
+    side, cell = _cells(box, radius)
+    dim = len(side)
+    stride = np.cumprod(np.concatenate([[1], side[:-1]])).astype(np.int64)
+    n_cells = int(np.prod(side))
+    rows = _half_stencil(dim)
+    r2 = float(radius) ** 2
+
+    def rebuild(position, nl):
+        x = jax.lax.stop_gradient(position)
+        n = x.shape[0]
+        i32 = jnp.int32
+        k = jnp.clip(jnp.floor(x / jnp.asarray(cell, x.dtype)), 0,
+                     jnp.asarray(side - 1, x.dtype)).astype(i32)
+        order = jnp.argsort(jnp.sum(k * jnp.asarray(stride, i32), axis=-1),
+                            stable=True).astype(i32)
+        ks, xs = k[order], x[order]
+        count = jnp.zeros(n_cells, i32).at[jnp.sum(ks * jnp.asarray(stride, i32), axis=-1)
+                                           ].add(1)
+        start = jnp.concatenate([jnp.zeros(1, i32), jnp.cumsum(count, dtype=i32)])
+        # Each sorted body's runs: cells k0 - 1 .. k0 + 1 of the rows of the stencil.
+        up = ks[:, None, 1:] + jnp.asarray(rows, i32)[None]
+        inside = jnp.all((up >= 0) & (up < jnp.asarray(side[1:], i32)), axis=-1)
+        row0 = jnp.sum(jnp.clip(up, 0, jnp.asarray(side[1:] - 1, i32)) *
+                       jnp.asarray(stride[1:], i32), axis=-1)
+        lo = start[row0 + jnp.maximum(ks[:, :1] - 1, 0)]
+        hi = start[row0 + jnp.minimum(ks[:, :1] + 1, side[0] - 1) + 1]
+        lo = lo.at[:, 0].set(jnp.arange(1, n + 1, dtype=i32))  # own run: after self
+        hi = jnp.where(inside, hi, lo)
+        q = lo[:, :, None] + jnp.arange(width, dtype=i32)
+        qc = jnp.minimum(q, n - 1)
+        d2 = jnp.sum((xs[qc] - xs[:, None, None, :]) ** 2, axis=-1)
+        near = ((q < hi[:, :, None]) & (d2 < r2)).reshape(n, -1)
+        per = jnp.sum(near, axis=1, dtype=i32)
+        first = jnp.cumsum(per, dtype=i32) - per
+        slot = jnp.where(near, first[:, None] + jnp.cumsum(near, axis=1, dtype=i32) - 1,
+                         max_pairs)
+        a = jnp.broadcast_to(order[:, None], slot.shape)
+        b = order[qc.reshape(n, -1)]
+        pad = jnp.full((2, max_pairs), capacity, i32)
+        idx = pad.at[:, slot].set(jnp.stack([jnp.minimum(a, b), jnp.maximum(a, b)]),
+                                  mode="drop")
+        err = nl.error.update(pec.NEIGHBOR_LIST_OVERFLOW, first[-1] + per[-1] > max_pairs)
+        err = err.update(pec.CELL_LIST_OVERFLOW, jnp.any(hi - lo > width))
+        return dataclasses.replace(nl, idx=idx.astype(nl.idx.dtype),
+                                   reference_position=position, error=err)
+
+    rebuild.sorted_cells = (box, radius, capacity)
+    return rebuild
+
+
+def rebuild_for(nbrs: Neighbors, positions, mult: float, extra: int) -> Neighbors:
+    """``nbrs`` with its :func:`sorted_cells_rebuild` sized for its own buffer and for
+    every array of ``positions`` (host; an ensemble's lists share one rebuild)."""
+    spec = getattr(nbrs.rebuild, "sorted_cells", None)
+    if spec is None:
+        return nbrs
+    box, radius, capacity = spec
+    width = row_capacity(positions, box, radius, mult, extra)
+    return dataclasses.replace(nbrs, rebuild=sorted_cells_rebuild(
+        box, radius, capacity, nbrs.nl.max_occupancy, width))
 
 #: The most entries an int32 index reaches: jax-md numbers the rebuild's candidate
 #: pairs with one (``prune_cell_list_sparse``'s cumulative sum).
@@ -304,24 +431,23 @@ def _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_c
 SMALL = 64
 #: The default skin, as a fraction of the cutoff (:func:`default_skin`): 0.5, and 1.0
 #: from :data:`LARGE` slots up.
-SKIN, SKIN_LARGE, LARGE = 0.5, 1.0, 32768
+SKIN, SKIN_LARGE, LARGE = 0.5, 1.0, 2**17
 
 
 def default_skin(config: Config, cutoff: float) -> float:
     """The skin (m) when none is given: half the cutoff, or the whole cutoff from
-    :data:`LARGE` (2^15) slots up.
+    :data:`LARGE` (2^17) slots up.
 
     A larger skin lists more pairs (the broad phase passes over them every step) and
-    rebuilds less often (a rebuild passes over 3^dim cells of the list radius for
-    every body). The switch was at 4096 slots until 2026-12-23, chosen on
-    ``throughput.py``'s start lists when the step cost 2-3x what it costs now.
-    Measured again side by side (benchmarks/README.md; float32, 2-core CPU, medians
-    of 5 alternated calls, ms a step, half / whole cutoff): at N = 1e4, 100 steps a
-    call, ``throughput.py``'s 3-D case 11.6 / 16.8 and 2-D case 3.70 / 4.47 (lists
-    regrown keeping the fraction), ``reference_seed.py``'s 3-D case 16.4 / 31.2
-    (no rebuild in the first 300 steps with half the cutoff); at N = 1e5, 30 steps,
-    the reference case 416 / 343 (one rebuild with half the cutoff, none with the
-    whole). 2^15 lies between the two sizes measured; it is not an optimum.
+    rebuilds less often. The switch was at 4096 slots until 2026-12-23, then at 2^15,
+    where a rebuild by jax-md of 1e5 bodies (~2 s in 3-D) made the whole cutoff
+    1.2x faster at N = 1e5. Since the rebuild sorts the bodies by cell
+    (:func:`sorted_cells_rebuild`, 3.4-3.8x faster), half the cutoff is faster at
+    every size measured (benchmarks/README.md; float32, 2-core CPU, medians of 3
+    alternated calls of 50 steps, ms a step, half / whole cutoff): ``throughput.py``'s
+    cases at N = 1e5, 2-D 36.4 / 46.3 and 3-D 172 / 288; at N = 1e4 (2026-12-23, with
+    jax-md's rebuild) 3-D 11.6 / 16.8, 2-D 3.70 / 4.47. 2^17 is the first power of
+    two above the sizes measured, not an optimum.
     """
     return (SKIN_LARGE if config.capacity >= LARGE else SKIN) * cutoff
 

@@ -93,16 +93,64 @@ def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
     np.testing.assert_array_equal(np.asarray(out.nl.reference_position), pos)
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
+    """neighbors.sorted_cells_rebuild (the step's rebuild of a cell-list list)
+    against brute force: bodies in clusters (many to a cell), stacked on one point
+    (dead slots at a merge), outside the box and on its far faces, on grids of 14,
+    3 and 1 cells a side: every pair (i < j) closer than the list radius once, the rest of
+    the buffer padding (``capacity``), in jit, float32 and float64; a run of cells
+    longer than its static width (8 here, where 20 slots share a point), or more
+    pairs than the buffer holds, is the list's overflow (never a silently short
+    list)."""
+    n, cut, skin = 400, 0.05, 0.02
+    box = (1.0,) * dim
+    r = np.full(n, 0.004)
+    cfg = jc.Config(dim=dim, box=box, dt=1e-3, capacity=n)
+    st = jc.init_state(cfg, jc.Params.tio2(dim=dim), initial.place(r, box, rng=dim), r)
+    lst = jc.allocate(cfg, st, cutoff=cut, skin=skin)
+    assert lst.rebuild.sorted_cells == (box, cut + skin, n)
+    rng = np.random.default_rng(dim)
+    centres = rng.uniform(0, 1, (6, dim))
+    x = centres[rng.integers(0, 6, n)] + rng.normal(0, 0.03, (n, dim))
+    x[:20] = x[20]                                   # stacked slots
+    x[20:30] = rng.uniform(-0.05, 1.05, (10, dim))   # a few outside the box
+    x[30:35] = 1.0                                   # on the far faces
+    checked = 0
+    for radius in (cut + skin, 0.3, 0.9):     # 14, 3 and 1 cells a side
+        want = nb.brute_force_pairs(x, radius)
+        for dtype in (np.float64, np.float32):
+            xd = jnp.asarray(x, dtype)
+            width = nb.row_capacity([xd], box, radius, 1.0, 0)
+            fits = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, width)
+            out = jax.jit(fits)(xd, lst.nl)
+            assert not bool(out.did_buffer_overflow)
+            idx = np.asarray(out.idx)
+            assert idx.shape == (2, len(want) + 7)
+            got = list(zip(idx[0][:len(want)].tolist(), idx[1][:len(want)].tolist(),
+                           strict=True))
+            assert set(got) == nb.brute_force_pairs(np.asarray(xd, np.float64), radius)
+            assert len(set(got)) == len(got) and all(i < j for i, j in got)
+            assert np.all(idx[:, len(want):] == n)
+            np.testing.assert_array_equal(np.asarray(out.reference_position), xd)
+            checked += 1
+    short_row = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, 8)
+    short_buf = nb.sorted_cells_rebuild(box, radius, n, len(want) - 1, width)
+    assert bool(jax.jit(short_row)(xd, lst.nl).did_buffer_overflow)
+    assert bool(jax.jit(short_buf)(xd, lst.nl).did_buffer_overflow)
+    assert checked == 6
+
+
 def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above(monkeypatch):
-    """neighbors.default_skin: half the cutoff below ``LARGE`` slots (2^15; 4096, the
-    old switch, now gets half), the whole cutoff from there on, for a single list
-    and for an ensemble's lists alike (the lists built with ``LARGE`` moved down to
-    4096: 2^15 bodies would cost the suite their placement); a skin the config
-    names is kept."""
+    """neighbors.default_skin: half the cutoff below ``LARGE`` slots (2^17; 4096 and
+    2^15, the old switches, now get half), the whole cutoff from there on, for a
+    single list and for an ensemble's lists alike (the lists built with ``LARGE``
+    moved down to 4096: 2^17 bodies would cost the suite their placement); a skin
+    the config names is kept."""
     from jaxcoh import ensemble
 
-    assert nb.LARGE == 2**15
-    for n, want in ((nb.LARGE - 1, 0.5), (nb.LARGE, 1.0)):
+    assert nb.LARGE == 2**17
+    for n, want in ((2**15, 0.5), (nb.LARGE - 1, 0.5), (nb.LARGE, 1.0)):
         cfg = jc.Config(dim=3, box=(1.0,) * 3, dt=1e-4, capacity=n)
         assert nb.default_skin(cfg, 2e-6) == pytest.approx(want * 2e-6)
     n = 4096
