@@ -35,6 +35,7 @@ SCRIPTS = [
     ("ensemble", "ensemble.py", []),
     ("gradient", "gradient.py", []),
     ("startup", "startup.py", []),
+    ("rebuild", "rebuild.py", []),
 ]
 
 

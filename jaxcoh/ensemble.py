@@ -289,9 +289,6 @@ def _pad_and_stack(config, members, lists, cutoff, skin, mult, extra):
                                capacity_multiplier=mult, extra_capacity=more)
         extra = more
     template = _shared_statics(config, template, mult, members[t].position.dtype)
-    template = nb.rebuild_for(template, [m.position for m in members],
-                              mult or config.neighbor_capacity_multiplier,
-                              1 if extra is None else extra)
     w = template.nl.max_occupancy
     pad_value = config.capacity
 

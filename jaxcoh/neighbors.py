@@ -4,7 +4,7 @@
 (jax-md builds the first list). ``Neighbors.update`` (called by the step) lives inside
 ``jit``; it rebuilds the list when a pair that can touch might be missing (a list of
 every pair is kept as it is). A list with cells is rebuilt by
-:func:`sorted_cells_rebuild` (the same pairs as jax-md's rebuild, 3-4x faster), one
+:func:`sorted_cells_rebuild` (the same pairs as jax-md's rebuild, 2-3x faster), one
 without by jax-md. Overflow never passes silently: it is a status bit of the step
 (``Status.NEIGHBOR_OVERFLOW``), and the host driver reallocates and repeats the chunk.
 
@@ -237,9 +237,12 @@ def allocate(
     if all_pairs:
         rebuild = None
     elif use_cells:
-        rebuild = sorted_cells_rebuild(
-            tuple(box.tolist()), cutoff + skin, config.capacity, nl.max_occupancy,
-            row_capacity([state.position], box, cutoff + skin, mult, extra_capacity))
+        # A run of three cells holds at most three times jax-md's cell capacity
+        # (the fullest cell at the allocation times the multiplier, plus the extra
+        # slots): the rebuild overflows only where jax-md's cell list would.
+        rebuild = sorted_cells_rebuild(tuple(box.tolist()), cutoff + skin,
+                                       config.capacity, nl.max_occupancy,
+                                       3 * nl.cell_list_capacity)
     else:
         rebuild = _neighbor_fn(tuple(box.tolist()), cutoff + skin, 0.0, mult, use_cells,
                                str(state.position.dtype)).update
@@ -266,9 +269,11 @@ def _cells(box, radius):
 
 
 def row_capacity(positions, box, radius: float, mult: float, extra: int) -> int:
-    """The static width of :func:`sorted_cells_rebuild`'s rows (host): the most
-    bodies in three consecutive cells along the first axis, over ``positions`` (one
-    array per list that will share the rebuild), times ``mult``, plus ``extra``."""
+    """The most bodies in three consecutive cells along the first axis (the longest
+    run of :func:`sorted_cells_rebuild`) over ``positions`` (one array per list),
+    times ``mult``, plus ``extra`` (host). ``allocate`` gives the rebuild three times
+    jax-md's cell capacity, which is at least this with the same ``mult`` and
+    ``extra``, and slack for cells that fill up between reallocations."""
     side, width = _cells(box, radius)
     most = 1
     for x in positions:
@@ -295,7 +300,8 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
                          width: int):
     """``rebuild(position, nl) -> nl``: jax-md's list ``nl`` rebuilt for ``position``
     with every pair (i < j) closer than ``radius`` (the list radius), the same pairs
-    as jax-md's own rebuild of that list, in 3-4x less time (benchmarks/README.md).
+    as jax-md's own rebuild of that list, 1.9-3.1x faster (``benchmarks/rebuild.py``:
+    2-D and 3-D, N = 1e4 and 1e5; 2.6x and 3.1x at 1e5).
 
     The bodies are sorted by cell (cells of at least ``radius``, the first axis
     fastest), so the bodies of three consecutive cells along the first axis are one
@@ -303,8 +309,8 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
     its own run and with those of the runs of the half stencil above it
     (:func:`_half_stencil`: 2 runs in 2-D, 5 in 3-D, where jax-md's cell list tries
     3^dim cells of its cell capacity); ``width`` (static) bounds a run
-    (:func:`row_capacity`). Then one pass compacts the pairs in the buffer's order
-    (by body in sorted order). A run longer than ``width`` sets jax-md's
+    (:func:`row_capacity` is the need). Then one pass compacts the pairs in the
+    buffer's order (by body in sorted order). A run longer than ``width`` sets jax-md's
     ``CELL_LIST_OVERFLOW``, more pairs than ``max_pairs`` its
     ``NEIGHBOR_LIST_OVERFLOW``: both are ``did_buffer_overflow``, the step's
     ``Status.NEIGHBOR_OVERFLOW``, and the driver reallocates (with a new ``width``).
@@ -359,20 +365,9 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
         return dataclasses.replace(nl, idx=idx.astype(nl.idx.dtype),
                                    reference_position=position, error=err)
 
-    rebuild.sorted_cells = (box, radius, capacity)
+    rebuild.sorted_cells = (box, radius, capacity, width)
     return rebuild
 
-
-def rebuild_for(nbrs: Neighbors, positions, mult: float, extra: int) -> Neighbors:
-    """``nbrs`` with its :func:`sorted_cells_rebuild` sized for its own buffer and for
-    every array of ``positions`` (host; an ensemble's lists share one rebuild)."""
-    spec = getattr(nbrs.rebuild, "sorted_cells", None)
-    if spec is None:
-        return nbrs
-    box, radius, capacity = spec
-    width = row_capacity(positions, box, radius, mult, extra)
-    return dataclasses.replace(nbrs, rebuild=sorted_cells_rebuild(
-        box, radius, capacity, nbrs.nl.max_occupancy, width))
 
 #: The most entries an int32 index reaches: jax-md numbers the rebuild's candidate
 #: pairs with one (``prune_cell_list_sparse``'s cumulative sum).
@@ -442,12 +437,12 @@ def default_skin(config: Config, cutoff: float) -> float:
     rebuilds less often. The switch was at 4096 slots until 2026-12-23, then at 2^15,
     where a rebuild by jax-md of 1e5 bodies (~2 s in 3-D) made the whole cutoff
     1.2x faster at N = 1e5. Since the rebuild sorts the bodies by cell
-    (:func:`sorted_cells_rebuild`, 3.4-3.8x faster), half the cutoff is faster at
-    every size measured (benchmarks/README.md; float32, 2-core CPU, medians of 3
-    alternated calls of 50 steps, ms a step, half / whole cutoff): ``throughput.py``'s
-    cases at N = 1e5, 2-D 36.4 / 46.3 and 3-D 172 / 288; at N = 1e4 (2026-12-23, with
-    jax-md's rebuild) 3-D 11.6 / 16.8, 2-D 3.70 / 4.47. 2^17 is the first power of
-    two above the sizes measured, not an optimum.
+    (:func:`sorted_cells_rebuild`, 2.6-3.1x faster at 1e5), half the cutoff is
+    faster at every size measured (benchmarks/README.md; float32, 2-core CPU,
+    medians of 3 alternated calls of 50 steps, ms a step, half / whole cutoff):
+    ``throughput.py``'s cases at N = 1e5, 2-D 36.4 / 46.3 and 3-D 172 / 288; at
+    N = 1e4 (2026-12-23, with jax-md's rebuild) 3-D 11.6 / 16.8, 2-D 3.70 / 4.47.
+    2^17 is the first power of two above the sizes measured, not an optimum.
     """
     return (SKIN_LARGE if config.capacity >= LARGE else SKIN) * cutoff
 

@@ -109,7 +109,9 @@ def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
     cfg = jc.Config(dim=dim, box=box, dt=1e-3, capacity=n)
     st = jc.init_state(cfg, jc.Params.tio2(dim=dim), initial.place(r, box, rng=dim), r)
     lst = jc.allocate(cfg, st, cutoff=cut, skin=skin)
-    assert lst.rebuild.sorted_cells == (box, cut + skin, n)
+    assert lst.rebuild.sorted_cells == (box, cut + skin, n, 3 * lst.nl.cell_list_capacity)
+    assert 3 * lst.nl.cell_list_capacity >= nb.row_capacity(
+        [st.position], box, cut + skin, cfg.neighbor_capacity_multiplier, 1)
     rng = np.random.default_rng(dim)
     centres = rng.uniform(0, 1, (6, dim))
     x = centres[rng.integers(0, 6, n)] + rng.normal(0, 0.03, (n, dim))
@@ -121,7 +123,7 @@ def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
         want = nb.brute_force_pairs(x, radius)
         for dtype in (np.float64, np.float32):
             xd = jnp.asarray(x, dtype)
-            width = nb.row_capacity([xd], box, radius, 1.0, 0)
+            width = nb.row_capacity([xd], box, radius, 1.0, 0)  # just fits
             fits = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, width)
             out = jax.jit(fits)(xd, lst.nl)
             assert not bool(out.did_buffer_overflow)
