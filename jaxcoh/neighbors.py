@@ -4,8 +4,8 @@
 (jax-md builds the first list). ``Neighbors.update`` (called by the step) lives inside
 ``jit``; it rebuilds the list when a pair that can touch might be missing (a list of
 every pair is kept as it is). A list with cells is rebuilt by
-:func:`sorted_cells_rebuild` (the same pairs as jax-md's rebuild, 2-3x faster), one
-without by jax-md. Overflow never passes silently: it is a status bit of the step
+:func:`sorted_cells_rebuild` (the same pairs as jax-md's rebuild, 1.3-2.5x faster),
+one without by jax-md. Overflow never passes silently: it is a status bit of the step
 (``Status.NEIGHBOR_OVERFLOW``), and the host driver reallocates and repeats the chunk.
 
 The list is jax-md's ``OrderedSparse`` format (each pair once, ``idx`` of shape
@@ -273,7 +273,7 @@ def row_capacity(positions, box, radius: float, mult: float, extra: int) -> int:
     run of :func:`sorted_cells_rebuild`) over ``positions`` (one array per list),
     times ``mult``, plus ``extra`` (host). ``allocate`` gives the rebuild three times
     jax-md's cell capacity, which is at least this with the same ``mult`` and
-    ``extra``, and slack for cells that fill up between reallocations."""
+    ``extra`` (>= 1), and slack for cells that fill up between reallocations."""
     side, width = _cells(box, radius)
     most = 1
     for x in positions:
@@ -300,8 +300,8 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
                          width: int):
     """``rebuild(position, nl) -> nl``: jax-md's list ``nl`` rebuilt for ``position``
     with every pair (i < j) closer than ``radius`` (the list radius), the same pairs
-    as jax-md's own rebuild of that list, 1.9-3.1x faster (``benchmarks/rebuild.py``:
-    2-D and 3-D, N = 1e4 and 1e5; 2.6x and 3.1x at 1e5).
+    as jax-md's own rebuild of that list, 1.3-2.5x faster (``benchmarks/rebuild.py``:
+    2-D 1.33x and 1.75x at N = 1e4 and 1e5, 3-D 2.28x and 2.48x).
 
     The bodies are sorted by cell (cells of at least ``radius``, the first axis
     fastest), so the bodies of three consecutive cells along the first axis are one
@@ -437,9 +437,10 @@ def default_skin(config: Config, cutoff: float) -> float:
     rebuilds less often. The switch was at 4096 slots until 2026-12-23, then at 2^15,
     where a rebuild by jax-md of 1e5 bodies (~2 s in 3-D) made the whole cutoff
     1.2x faster at N = 1e5. Since the rebuild sorts the bodies by cell
-    (:func:`sorted_cells_rebuild`, 2.6-3.1x faster at 1e5), half the cutoff is
+    (:func:`sorted_cells_rebuild`, 1.75-2.5x faster at 1e5), half the cutoff is
     faster at every size measured (benchmarks/README.md; float32, 2-core CPU,
-    medians of 3 alternated calls of 50 steps, ms a step, half / whole cutoff):
+    medians of 3 alternated calls of 50 steps, ms a step, half / whole cutoff, with
+    the rebuild's first runs, 2.6-3.1x faster than jax-md's at 1e5):
     ``throughput.py``'s cases at N = 1e5, 2-D 36.4 / 46.3 and 3-D 172 / 288; at
     N = 1e4 (2026-12-23, with jax-md's rebuild) 3-D 11.6 / 16.8, 2-D 3.70 / 4.47.
     2^17 is the first power of two above the sizes measured, not an optimum.
