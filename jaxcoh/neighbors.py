@@ -332,11 +332,10 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
         i32 = jnp.int32
         k = jnp.clip(jnp.floor(x / jnp.asarray(cell, x.dtype)), 0,
                      jnp.asarray(side - 1, x.dtype)).astype(i32)
-        order = jnp.argsort(jnp.sum(k * jnp.asarray(stride, i32), axis=-1),
-                            stable=True).astype(i32)
+        cell_of = jnp.sum(k * jnp.asarray(stride, i32), axis=-1)
+        order = jnp.argsort(cell_of, stable=True).astype(i32)
         ks, xs = k[order], x[order]
-        count = jnp.zeros(n_cells, i32).at[jnp.sum(ks * jnp.asarray(stride, i32), axis=-1)
-                                           ].add(1)
+        count = jnp.zeros(n_cells, i32).at[cell_of].add(1)
         start = jnp.concatenate([jnp.zeros(1, i32), jnp.cumsum(count, dtype=i32)])
         # Each sorted body's runs: cells k0 - 1 .. k0 + 1 of the rows of the stencil.
         up = ks[:, None, 1:] + jnp.asarray(rows, i32)[None]
@@ -369,21 +368,23 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
     return rebuild
 
 
-#: The most entries an int32 index reaches: jax-md numbers the rebuild's candidate
-#: pairs with one (``prune_cell_list_sparse``'s cumulative sum).
+#: The most entries an int32 index reaches: jax-md numbers the candidate pairs of its
+#: build of a list (the allocation) with one (``prune_cell_list_sparse``'s cumulative
+#: sum).
 INDEX_MAX = 2**31 - 1
 
 
 def rebuild_candidates(config: Config, state: ParticleState, radius: float, mult: float,
                        extra_capacity: int, use_cells: bool) -> tuple[int, int]:
-    """``(entries, per_body)``: the candidate pairs jax-md's rebuild of a list of radius
-    ``radius`` (cutoff + skin) passes over, and of them each body's (host).
+    """``(entries, per_body)``: the candidate pairs jax-md's build of a list of radius
+    ``radius`` (cutoff + skin) passes over, and of them each body's (host; jax-md
+    builds the first list, :func:`sorted_cells_rebuild` the later ones).
 
     With cells, each body is tried against every slot of the 3^dim cells around its
     own: per_body = 3^dim x cell capacity, the capacity being the fullest cell's
     count at ``radius``-sized cells times ``mult``, plus ``extra_capacity`` (jax-md's
     ``cell_list.allocate``). Without cells, against every slot: per_body = capacity.
-    The rebuild holds several int32 arrays of ``entries`` (4 bytes an entry each)."""
+    The build holds several int32 arrays of ``entries`` (4 bytes an entry each)."""
     n = config.capacity
     if not use_cells:
         return n * n, n
@@ -402,7 +403,7 @@ def rebuild_candidates(config: Config, state: ParticleState, radius: float, mult
 
 def _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_cells,
                         all_pairs):
-    """A :class:`ConfigError` naming the sizes where jax-md's rebuild of this list
+    """A :class:`ConfigError` naming the sizes where jax-md's build of this list
     would number more candidate pairs than an int32 index holds (it would fail with
     an ``OverflowError`` deep in jax-md, 20 s into the allocation of 1e6 bodies, or
     run out of memory)."""
@@ -415,8 +416,8 @@ def _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_c
     how = (f"{3**config.dim} cells of up to {per_body // 3**config.dim} bodies each"
            if use_cells else "every slot (no cell list)")
     raise ConfigError(
-        f"the neighbour list of {config.capacity} bodies cannot be built: its rebuild "
-        f"tries each body against {how}, {config.capacity} x {per_body} = "
+        f"the neighbour list of {config.capacity} bodies cannot be built: jax-md's "
+        f"build of it tries each body against {how}, {config.capacity} x {per_body} = "
         f"{entries:.3g} candidate pairs, more than the {INDEX_MAX} an int32 index "
         f"holds (and several int32 arrays of that length, {4e-9 * entries:.0f} GB "
         f"each). The list radius is cutoff + skin = {cutoff:.3g} + {skin:.3g} m; the "
