@@ -257,6 +257,15 @@ def list_reach(radius, alive, travel):
     return jnp.where(alive, (1.0 + TOUCH_SLACK) * radius + travel, 0.0)
 
 
+#: :func:`candidates` gathers a list of at least this many entries column by column
+#: (below, two row gathers: the settled demo's 32808-entry pass 158-177 -> 85-143 us;
+#: from it, a gather per column: a jitted step of the 3-D reference case at N = 1e4,
+#: 1.3e6 entries, 55-60 -> 41-53 ms on the 2-core box, alternated processes; its
+#: 10-step rollout unchanged within noise, 23-30 ms a step either way). Between the
+#: two sizes measured; not an optimum.
+COLUMNS_FROM = 2**18
+
+
 def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
     """Pairs of the neighbour list ``idx`` (2, m) that can touch within the step.
 
@@ -276,9 +285,21 @@ def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
     pad = jnp.full((1,), n, jnp.int32)  # never empty
     ii = jnp.concatenate([jnp.minimum(idx[0], n).astype(jnp.int32), pad])
     jj = jnp.concatenate([jnp.minimum(idx[1], n).astype(jnp.int32), pad])
-    a, b = table[ii], table[jj]
-    gap = contact.safe_norm(b[:, :-2] - a[:, :-2]) - a[:, -2] - b[:, -2]
-    near = gap <= a[:, -1] + b[:, -1] + TOUCH_SLACK * a[:, -2]
+    if ii.shape[0] < COLUMNS_FROM:
+        a, b = table[ii], table[jj]
+        gap = contact.safe_norm(b[:, :-2] - a[:, :-2]) - a[:, -2] - b[:, -2]
+        near = gap <= a[:, -1] + b[:, -1] + TOUCH_SLACK * a[:, -2]
+    else:
+        # A long list: one gather per column, the squared distance summed component
+        # by component (the order of ``jnp.sum``'s). XLA:CPU wrote the two gathered
+        # rows out, four fusions reading them: ~44 ms of a 55-60 ms jitted step of
+        # the 3-D reference case at N = 1e4 (1.3e6 entries; perfetto trace of the
+        # XLA:CPU thunks); the column gathers and the test take ~21 ms.
+        cols = [table[:, k] for k in range(table.shape[1])]
+        a, b = [c[ii] for c in cols], [c[jj] for c in cols]
+        d2 = functools.reduce(jnp.add, [(b[k] - a[k]) ** 2 for k in range(x.shape[-1])])
+        gap = jnp.sqrt(d2) - a[-2] - b[-2]
+        near = gap <= a[-1] + b[-1] + TOUCH_SLACK * a[-2]
     out = compact(near, ii, jj, size)
     # Slots past the count hold the list's first entry, (0, 0) if it is padding.
     return dataclasses.replace(out, i=jnp.where(out.i < n, out.i, 0),

@@ -37,6 +37,47 @@ def test_neighbour_candidates_equal_brute_force(dim):
     assert nb.brute_force_pairs(moved, 0.05) <= nb.listed_pairs(upd)
 
 
+@pytest.mark.parametrize("dim,dtype", [(2, np.float64), (3, np.float32)])
+@pytest.mark.parametrize("columns_from", [1, None])
+def test_candidates_are_the_list_pairs_within_reach(dim, dtype, columns_from,
+                                                    monkeypatch):
+    """broad.candidates keeps, in list order, the listed pairs of live bodies whose
+    gap is within the sum of their travels (plus TOUCH_SLACK r), as a numpy test of
+    the same inequality finds them; padding entries and dead bodies never qualify.
+    Both ways of gathering (two row gathers below COLUMNS_FROM entries, one per
+    column from it) give these pairs."""
+    from jaxcoh import broad
+
+    if columns_from is not None:
+        monkeypatch.setattr(broad, "COLUMNS_FROM", columns_from)
+    rng = np.random.default_rng(dim)
+    n = 60
+    x = rng.uniform(0, 1, (n, dim)).astype(dtype)
+    r = rng.uniform(0.01, 0.05, n).astype(dtype)
+    travel = rng.uniform(0, 0.1, n).astype(dtype)
+    alive = rng.uniform(size=n) > 0.2
+    i, j = np.triu_indices(n, 1)
+    keep = rng.uniform(size=i.size) > 0.3  # a list of some of the pairs, padded
+    idx = np.full((2, keep.sum() + 25), n, np.int32)
+    idx[:, :keep.sum()] = np.stack([i[keep], j[keep]])
+    li, lj = idx[0, :keep.sum()], idx[1, :keep.sum()]
+    gap = np.linalg.norm(x[lj] - x[li], axis=-1) - r[li] - r[lj]
+    want = (alive[li] & alive[lj] & (gap <= travel[li] + travel[lj] +
+                                     broad.TOUCH_SLACK * r[li]))
+    assert 10 < want.sum() < want.size - 10  # both outcomes occur
+    size = int(want.sum()) + 7
+    # a function of this test's own (jit's cache is per function: the other
+    # parametrisation's trace would be reused across the monkeypatch)
+    got = jax.jit(lambda *a: broad.candidates(*a, size))(
+        jnp.asarray(idx), jnp.asarray(x), jnp.asarray(r), jnp.asarray(alive),
+        jnp.asarray(travel))
+    m = int(want.sum())
+    assert int(got.count) == m
+    np.testing.assert_array_equal(np.asarray(got.i)[:m], li[want])
+    np.testing.assert_array_equal(np.asarray(got.j)[:m], lj[want])
+    np.testing.assert_array_equal(np.asarray(got.valid), np.arange(size) < m)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
     """``Neighbors.update(x, reach)`` keeps the list unless a pair within
