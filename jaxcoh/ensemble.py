@@ -590,7 +590,9 @@ class _EnsembleDriver(driver.Driver):
         if grow.relist:
             self.alloc = driver.Allocation(
                 host_state, dict(capacity_multiplier=self.mult,
-                                 **nb.grow_kwargs(config, self.nbrs, grow.need_cutoff)),
+                                 **nb.grow_kwargs(config, self.nbrs, grow.need_cutoff,
+                                                  nb.repeated_extra(self.alloc,
+                                                                    host_state))),
                 batched=True)
             self.nbrs = self.alloc.make(self.config)
             self.n_dev = self.to_mesh(self.nbrs)

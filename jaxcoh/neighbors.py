@@ -470,8 +470,8 @@ def _neighbor_fn(box, cutoff, skin, mult, use_cells, dtype):
     )
 
 
-def grow_kwargs(config: Config, nbrs: Neighbors, need_cutoff: float | None = None
-                ) -> dict:
+def grow_kwargs(config: Config, nbrs: Neighbors, need_cutoff: float | None = None,
+                previous_extra: int | None = None) -> dict:
     """The :func:`allocate` arguments of a larger list after an overflow (host).
 
     A short cutoff becomes ``need_cutoff`` itself: the regrowth rule
@@ -480,12 +480,38 @@ def grow_kwargs(config: Config, nbrs: Neighbors, need_cutoff: float | None = Non
     2.25x the pairs in 2-D and 3.4x in 3-D for nothing: after one regrowth of
     ``benchmarks/throughput.py``'s cases, 2-D N = 1e4 366k -> 175k listed pairs,
     27.2 -> 23.0 ms a step; 3-D N = 1e3 110k -> 39k, 5.85 -> 4.03 ms.
+
+    The list is allocated again from the chunk's start, with half its buffer per
+    body as extra slots (jax-md adds them to the start's need, and to its cell
+    capacity). Alone, that converges when the chunk overflows again: from the same
+    start the buffer tends to twice the start's need (``b' = need + b / 2``), so a
+    chunk whose need outgrew that was repeated until the driver gave up. So
+    ``previous_extra``, the extra slots of the list being grown when it was
+    allocated from this same start (the driver passes it for a chunk that
+    overflows again), at least doubles: repeated regrowths grow geometrically.
     """
     if need_cutoff is not None and need_cutoff > nbrs.cutoff:
         return dict(cutoff=float(need_cutoff))
     n = max(config.capacity, 1)
     extra = max(-(-nbrs.idx.shape[-1] // (2 * n)), 1)  # +50 % pairs, per particle
+    if previous_extra is not None:
+        extra = max(extra, 2 * int(previous_extra))
     return dict(cutoff=nbrs.cutoff, skin=nbrs.skin or None, extra_capacity=extra)
+
+
+def repeated_extra(alloc, state) -> int | None:
+    """The extra slots per body of the allocation ``alloc`` (a
+    :class:`jaxcoh.driver.Allocation`, or None) when it was made from ``state``,
+    the start of the chunk that overflowed again (the same time and positions; an
+    ensemble's host copy of its members is a new object each time), for
+    :func:`grow_kwargs`; None otherwise (host)."""
+    if alloc is None:
+        return None
+    old = alloc.state
+    same = old is state or (
+        np.array_equal(np.asarray(old.time), np.asarray(state.time)) and
+        np.array_equal(np.asarray(old.position), np.asarray(state.position)))
+    return int(alloc.kwargs.get("extra_capacity") or 1) if same else None
 
 
 def grow(config: Config, state: ParticleState, nbrs: Neighbors,

@@ -378,7 +378,8 @@ class _RunDriver(driver.Driver):
             self.rebuild(grow.config)
         if grow.relist:
             self.alloc = driver.Allocation(
-                self.state, nb.grow_kwargs(self.config, self.nbrs, grow.need_cutoff))
+                self.state, nb.grow_kwargs(self.config, self.nbrs, grow.need_cutoff,
+                                           nb.repeated_extra(self.alloc, self.state)))
             self.nbrs = self.alloc.make(self.config)
 
     def overflow_error(self, message, bad, flags):

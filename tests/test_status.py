@@ -104,6 +104,37 @@ def test_run_recovers_from_neighbour_overflow():
                         max_reallocations=0)
 
 
+def test_run_grows_the_list_past_twice_its_start_need_within_one_chunk():
+    """A chunk whose neighbour need outgrows twice its start's: 8 spheres 0.11 m
+    apart (no pair within the 0.08 m list radius: a buffer of 8 slots) fly into a
+    row 0.022 m apart (18 pairs within it) and collide there, all within the one
+    200-step chunk. Each regrowth reallocates from the chunk's start; the run ends
+    with the result of a run whose list had room from the start (no collision
+    dropped), momentum conserved. A regrowth that only adds half the buffer per
+    body to the start's need stays at 8 slots and gives up after max_reallocations;
+    the extra slots now double when the same chunk overflows again."""
+    target = 0.5 + 2.2 * R * (np.arange(8) - 3.5)
+    vel = np.stack([(target - SPREAD[:, 0]) / 0.15, np.zeros(8)], axis=1)
+    st = jc.init_state(CFG, P, SPREAD, R, velocity=vel)
+    lst = jc.allocate(CFG, st)
+    assert lst.idx.shape[1] == 8
+    res = jc.simulate.run(CFG, P, st, 200, chunk_steps=200, record_every=0)
+    assert res.reallocations >= 2
+    assert Status(int(res.totals.status)) == Status.OK
+    assert int(res.totals.pair_collisions) > 0
+    roomy = jc.allocate(CFG, st, extra_capacity=8)
+    ref = jc.simulate.run(CFG, P, st, 200, nbrs=roomy, chunk_steps=200, record_every=0)
+    assert ref.reallocations == 0
+    assert int(res.totals.pair_collisions) == int(ref.totals.pair_collisions)
+    for f in ("position", "velocity"):
+        assert_same_to_rounding(np.asarray(getattr(res.state, f)),
+                                np.asarray(getattr(ref.state, f)), f)
+    p0 = np.sum(np.asarray(st.mass)[:, None] * vel, axis=0)
+    p1 = np.sum(np.asarray(res.state.mass)[:, None] * np.asarray(res.state.velocity),
+                axis=0)
+    np.testing.assert_allclose(p1, p0, rtol=1e-12, atol=1e-12 * np.abs(p0).max())
+
+
 def _touching_row(cfg):
     """8 spheres in a row, each touching the next (7 touching pairs), at rest."""
     packed = np.array([[0.3 + 2 * R * k, 0.5] for k in range(8)])
