@@ -17,10 +17,12 @@ without JAX; the JAX parts are imported where they are used.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import platform
 import statistics
+import sys
 import time
 
 import numpy as np
@@ -200,6 +202,21 @@ def enable_compile_cache():
         jax.config.update("jax_compilation_cache_dir", path)
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
     return path or None
+
+
+def each_case(dims, sizes, measure, line, quiet: bool) -> list[dict]:
+    """``measure(dim, n)`` for every dimension and size, in that order: each row
+    printed to stderr as JSON as it comes, and ``line(row)`` after "dim=... N=...: "
+    on stdout unless ``quiet`` (``--json``). Returns the rows."""
+    cases = []
+    for dim in dims:
+        for n in sizes:
+            row = measure(dim, n)
+            cases.append(row)
+            print(json.dumps(row), file=sys.stderr, flush=True)
+            if not quiet:
+                print(f"dim={dim} N={n}: {line(row)}", flush=True)
+    return cases
 
 
 def machine_info(**extra) -> dict:

@@ -74,17 +74,13 @@ def main(argv=None):
     ap.add_argument("--repeats", type=int, default=5)
     args = ap.parse_args(argv)
     t0 = time.perf_counter()
-    cases = []
-    for dim in [int(d) for d in args.dims.split(",")]:
-        sizes = args.sizes or ("10000" if args.quick else "10000,100000")
-        for n in [int(float(s)) for s in sizes.split(",")]:
-            row = measure(dim, n, args.repeats)
-            cases.append(row)
-            print(json.dumps(row), file=sys.stderr, flush=True)
-            if not args.json:
-                print(f"dim={dim} N={n}: jaxcoh {row['jaxcoh_s'] * 1e3:.1f} ms, jax-md "
-                      f"{row['jaxmd_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x), same "
-                      f"pairs: {row['same_pairs']}", flush=True)
+    sizes = args.sizes or ("10000" if args.quick else "10000,100000")
+    cases = common.each_case(
+        [int(d) for d in args.dims.split(",")], [int(float(s)) for s in sizes.split(",")],
+        lambda dim, n: measure(dim, n, args.repeats),
+        lambda row: (f"jaxcoh {row['jaxcoh_s'] * 1e3:.1f} ms, jax-md "
+                     f"{row['jaxmd_s'] * 1e3:.1f} ms ({row['speedup']:.2f}x), same "
+                     f"pairs: {row['same_pairs']}"), args.json)
     out = dict(cases=cases, machine=common.machine_info(), repeats=args.repeats,
                wall_s=time.perf_counter() - t0)
     if args.json:

@@ -289,16 +289,12 @@ def main(argv=None):
              ([1000, 10_000] if args.quick else [1000, 10_000, 100_000]))
     dims = [int(d) for d in args.dims.split(",")]
     t0 = time.perf_counter()
-    cases = []
-    for dim in ([] if args.profile_only else dims):
-        for n in sizes:
-            row = measure_case(dim, n, args.quick, repeats)
-            cases.append(row)
-            print(json.dumps(row), file=sys.stderr, flush=True)
-            if not args.json:
-                print(f"dim={dim} N={n}: jaxcoh {row['jaxcoh_psps']:.3e} psps, "
-                      f"jax-md soft sphere {row['jaxmd_softsphere_psps']:.3e} psps, "
-                      f"ratio {row['ratio']:.3f}", flush=True)
+    cases = common.each_case(
+        [] if args.profile_only else dims, sizes,
+        lambda dim, n: measure_case(dim, n, args.quick, repeats),
+        lambda row: (f"jaxcoh {row['jaxcoh_psps']:.3e} psps, jax-md soft sphere "
+                     f"{row['jaxmd_softsphere_psps']:.3e} psps, ratio {row['ratio']:.3f}"),
+        args.json)
     out = dict(cases=cases, machine=machine_info(),
                setup=dict(diameter=DIAMETER, speed_rms=SPEED, dt=DT,
                           fraction=FRACTION, drag="stokes", gravity=True,
