@@ -89,6 +89,25 @@ def record_compiles():
     return _recording_compiles
 
 
+_XLA_DEFAULT_TEST = ("tests/test_xla_default.py::"
+                     "test_bit_exact_claims_hold_at_the_default_xla_level")
+
+
+@pytest.hookimpl(trylast=True)  # after -k / -m have deselected theirs
 def pytest_collection_modifyitems(session, config, items):
     rank = {name: k for k, name in enumerate(_HEAVY_FIRST)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))
+    # A session that runs tests/test_xla_default.py leaves the bit-exact claims it
+    # reruns (its CLAIMS) to it: they run there, at XLA's default level (the one
+    # users get), not a second time here at level 0 (~23 s of the suite's worker
+    # time). Run alone, or in a session without that test, each runs here as usual.
+    if os.environ.get("JAXCOH_TEST_XLA_DEFAULT") == "1":
+        return
+    if not any(item.nodeid == _XLA_DEFAULT_TEST for item in items):
+        return
+    from test_xla_default import CLAIMS
+
+    moved = [item for item in items if item.nodeid in CLAIMS]
+    if moved:
+        config.hook.pytest_deselected(items=moved)
+        items[:] = [item for item in items if item.nodeid not in CLAIMS]
