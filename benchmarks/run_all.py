@@ -36,6 +36,7 @@ SCRIPTS = [
     ("gradient", "gradient.py", []),
     ("startup", "startup.py", []),
     ("rebuild", "rebuild.py", []),
+    ("placement", "placement.py", []),
 ]
 
 

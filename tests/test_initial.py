@@ -1,6 +1,5 @@
-"""Initial conditions: sizes, non-overlapping placement (fast at 1e5), files."""
-
-import time
+"""Initial conditions: sizes, non-overlapping placement, files (placement wall times:
+benchmarks/placement.py)."""
 
 import numpy as np
 import pytest
@@ -50,27 +49,36 @@ def test_same_seed_same_placement_other_seed_differs():
     assert np.array_equal(a, b) and not np.array_equal(a, c)
 
 
-def test_lattice_is_fast_for_1e5_particles():
-    r = initial.lognormal(100_000, 1e-6, 1.5, rng=0, d_max=3e-6)
-    t = time.perf_counter()
-    pos = initial.place(r, [2e-3, 2e-3], rng=0, method="lattice")
-    elapsed = time.perf_counter() - t
-    assert elapsed < 5.0
-    assert pos.shape == (100_000, 2)
-    assert np.all(pos - r[:, None] >= 0) and np.all(pos + r[:, None] <= 2e-3)
-    # no overlap: the cell-grid check of init_state (O(n)) on a sample region
+def _assert_no_overlap(pos, r, box):
+    """No two spheres closer than touching (init_state's rule: a surface gap of at
+    least minus both contact slacks), over every pair (a k-d tree above 2000)."""
     from jaxcoh.state import _worst_overlap
 
-    sel = np.all(pos < 3e-4, axis=1)
-    _, _, gap = _worst_overlap(pos[sel], r[sel])
-    assert gap >= 0
+    i, j, gap = _worst_overlap(pos, r)
+    slack = initial.contact_slack(r[i], box) + initial.contact_slack(r[j], box)
+    assert i < 0 or gap >= -slack, (i, j, gap, slack)
 
 
-def test_random_is_reasonably_fast():
+def test_lattice_places_1e5_particles_inside_without_overlap():
+    # Its wall time is benchmarks/placement.py's (no timed assertion here).
+    r = initial.lognormal(100_000, 1e-6, 1.5, rng=0, d_max=3e-6)
+    pos = initial.place(r, [2e-3, 2e-3], rng=0, method="lattice")
+    assert pos.shape == (100_000, 2)
+    assert np.all(pos - r[:, None] >= 0) and np.all(pos + r[:, None] <= 2e-3)
+    # no overlap anywhere: spheres of adjacent cells may touch (init_state's rule)
+    _assert_no_overlap(pos, r, [2e-3, 2e-3])
+
+
+def test_random_places_5000_particles_inside_without_overlap():
+    # Its wall time is benchmarks/placement.py's (no timed assertion here).
     r = initial.lognormal(5000, 1e-6, 1.5, rng=0, d_max=3e-6)
-    t = time.perf_counter()
-    initial.place(r, [4e-4, 4e-4], rng=0, method="random")
-    assert time.perf_counter() - t < 10.0
+    pos = initial.place(r, [4e-4, 4e-4], rng=0, method="random")
+    assert pos.shape == (5000, 2)
+    assert np.all(pos - r[:, None] >= 0) and np.all(pos + r[:, None] <= 4e-4)
+    _assert_no_overlap(pos, r, [4e-4, 4e-4])
+    # uniform, not packed into a corner: each quadrant holds about a quarter
+    quad = np.bincount(2 * (pos[:, 0] > 2e-4) + (pos[:, 1] > 2e-4), minlength=4)
+    assert np.all(np.abs(quad / 5000 - 0.25) < 0.03), quad
 
 
 def test_lognormal_statistics_and_clipping():
