@@ -135,6 +135,31 @@ def test_run_grows_the_list_past_twice_its_start_need_within_one_chunk():
     np.testing.assert_allclose(p1, p0, rtol=1e-12, atol=1e-12 * np.abs(p0).max())
 
 
+def test_ensemble_grows_the_list_past_twice_its_start_need_within_one_chunk():
+    """The ensemble driver's regrowth on the start of the test above (one member,
+    one device): the member's list overflows again from the same chunk start and its
+    extra slots double, so the one 200-step chunk ends with the collisions and state
+    (to rounding: a vmapped program) of a single run whose list had room from the
+    start. Without the doubling: EnsembleOverflow after 8 reallocations."""
+    from jaxcoh import ensemble as en
+
+    target = 0.5 + 2.2 * R * (np.arange(8) - 3.5)
+    vel = np.stack([(target - SPREAD[:, 0]) / 0.15, np.zeros(8)], axis=1)
+    st = jc.init_state(CFG, P, SPREAD, R, velocity=vel)
+    ens = en.run(CFG, P, en.stack([st]), 200, chunk_steps=200, record_every=0,
+                 devices=jax.devices()[:1])
+    assert len(ens.reallocations) >= 2
+    assert all(r.members == (0,) for r in ens.reallocations)
+    assert Status(int(ens.totals.status[0])) == Status.OK
+    roomy = jc.allocate(CFG, st, extra_capacity=8)
+    ref = jc.simulate.run(CFG, P, st, 200, nbrs=roomy, chunk_steps=200, record_every=0)
+    assert ref.reallocations == 0 and int(ref.totals.pair_collisions) > 0
+    assert int(ens.totals.pair_collisions[0]) == int(ref.totals.pair_collisions)
+    for f in ("position", "velocity"):
+        assert_same_to_rounding(np.asarray(getattr(ens.state, f))[0],
+                                np.asarray(getattr(ref.state, f)), f)
+
+
 def _touching_row(cfg):
     """8 spheres in a row, each touching the next (7 touching pairs), at rest."""
     packed = np.array([[0.3 + 2 * R * k, 0.5] for k in range(8)])
