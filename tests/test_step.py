@@ -188,16 +188,17 @@ def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above(monkey
     """neighbors.default_skin: half the cutoff below ``LARGE`` slots (2^17; 4096 and
     2^15, the old switches, now get half), the whole cutoff from there on, for a
     single list and for an ensemble's lists alike (the lists built with ``LARGE``
-    moved down to 4096: 2^17 bodies would cost the suite their placement); a skin
-    the config names is kept."""
+    moved down to 1024 bodies, a list with cells: 2^17 bodies would cost the suite
+    their placement, 4096 cost it 13 s of allocations); a skin the config names is
+    kept."""
     from jaxcoh import ensemble
 
     assert nb.LARGE == 2**17
     for n, want in ((2**15, 0.5), (nb.LARGE - 1, 0.5), (nb.LARGE, 1.0)):
         cfg = jc.Config(dim=3, box=(1.0,) * 3, dt=1e-4, capacity=n)
         assert nb.default_skin(cfg, 2e-6) == pytest.approx(want * 2e-6)
-    n = 4096
-    box = (0.02, 0.02)
+    n = 1024
+    box = (0.01, 0.01)  # the area fraction of 4096 of them in 0.02 m
     r = np.full(n, 2e-5)
     cfg = jc.Config(dim=2, box=box, dt=1e-4, capacity=n)
     p = jc.Params.tio2(2)
