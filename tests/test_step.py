@@ -188,9 +188,8 @@ def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above(monkey
     """neighbors.default_skin: half the cutoff below ``LARGE`` slots (2^17; 4096 and
     2^15, the old switches, now get half), the whole cutoff from there on, for a
     single list and for an ensemble's lists alike (the lists built with ``LARGE``
-    moved down to 1024 bodies, a list with cells: 2^17 bodies would cost the suite
-    their placement, 4096 cost it 13 s of allocations); a skin the config names is
-    kept."""
+    moved down to 1024 bodies: 2^17 bodies would cost the suite their placement,
+    4096 cost it 13 s of allocations); a skin the config names is kept."""
     from jaxcoh import ensemble
 
     assert nb.LARGE == 2**17
