@@ -489,9 +489,17 @@ def grow_kwargs(config: Config, nbrs: Neighbors, need_cutoff: float | None = Non
     ``previous_extra``, the extra slots of the list being grown when it was
     allocated from this same start (the driver passes it for a chunk that
     overflows again), at least doubles: repeated regrowths grow geometrically.
+
+    A larger cutoff keeps the skin's ratio to it (a skin ``config.skin`` names is
+    kept as it is, by :func:`allocate`): the default skin's ratio
+    (:func:`default_skin`) for a list allocated with it, and the ratio of one that
+    ``allocate(skin=...)`` chose, which a regrown list used to lose.
     """
     if need_cutoff is not None and need_cutoff > nbrs.cutoff:
-        return dict(cutoff=float(need_cutoff))
+        grown = dict(cutoff=float(need_cutoff))
+        if not config.skin and nbrs.skin:
+            grown["skin"] = float(nbrs.skin * need_cutoff / nbrs.cutoff)
+        return grown
     n = max(config.capacity, 1)
     extra = max(-(-nbrs.idx.shape[-1] // (2 * n)), 1)  # +50 % pairs, per particle
     if previous_extra is not None:

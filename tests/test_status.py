@@ -316,6 +316,28 @@ def test_run_shrinks_automatic_buffers_once_the_need_falls(monkeypatch):
         assert_same_to_rounding(res.frames[key], ref.frames[key], key)
 
 
+def test_a_grown_cutoff_keeps_the_skins_ratio():
+    """neighbors.grow_kwargs on a short cutoff: the regrown list's skin keeps its
+    ratio to the cutoff, a skin allocate() was given (a fifth) as the default one
+    (a half); a skin the config names stays as it is."""
+    from jaxcoh import initial
+    from jaxcoh import neighbors as nb
+
+    cfg = CFG.replace(capacity=300, cutoff=None, skin=None)
+    r = np.full(300, 2e-3)
+    st = jc.init_state(cfg, P, initial.place(r, cfg.box, rng=0), r)
+    for skin, ratio in ((None, 0.5), (0.002, 0.2)):
+        lst = jc.allocate(cfg, st, cutoff=0.01, skin=skin)
+        assert not lst.all_pairs and lst.skin == pytest.approx(ratio * 0.01)
+        grown = jc.allocate(cfg, st, **nb.grow_kwargs(cfg, lst, 0.03))
+        assert grown.cutoff == pytest.approx(0.03)
+        assert grown.skin == pytest.approx(ratio * 0.03)
+    named = cfg.replace(skin=0.004)
+    lst = jc.allocate(named, st, cutoff=0.01)
+    grown = jc.allocate(named, st, **nb.grow_kwargs(named, lst, 0.03))
+    assert lst.skin == pytest.approx(0.004) and grown.skin == pytest.approx(0.004)
+
+
 def test_one_regrowth_rule():
     """driver.regrowth: buffers at least double, a short cutoff grows at least
     geometrically (the chunk-start state may not show the travel), a pair or
