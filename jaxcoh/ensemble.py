@@ -238,6 +238,10 @@ def allocate(
         cutoff = max(nb.required_cutoff(config, s) for s in members)
     cutoff = cutoff or config.cutoff
     skin = skin or config.skin or nb.default_skin(config, cutoff)
+    # Each member's list must be buildable, not only the first's (which allocate
+    # checks): a crowded cell in a later member would fail deep in jax-md.
+    nb.check_list_sizes(config, members, cutoff, skin, capacity_multiplier,
+                        extra_capacity)
     first = nb.allocate(config, members[0], cutoff=cutoff, skin=skin,
                         capacity_multiplier=capacity_multiplier,
                         extra_capacity=extra_capacity)

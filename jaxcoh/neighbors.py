@@ -213,20 +213,7 @@ def allocate(
     if extra_capacity is None:
         extra_capacity = 1
     box = np.asarray(config.box, dtype=np.float64)
-    chosen = cutoff or config.cutoff
-    cutoff = float(chosen or required_cutoff(config, state))
-    skin = float(skin or config.skin or default_skin(config, cutoff))
-    diag = float(np.linalg.norm(box))
-    # Up to SMALL slots every pair is listed (at most ~2000 pairs): no cutoff to
-    # outgrow, however fast the bodies or large the agglomerates become.
-    all_pairs = cutoff + skin >= diag or (chosen is None and config.capacity <= SMALL)
-    if all_pairs:
-        cutoff = diag * 1.001
-        skin = 0.0
-    cells = np.floor(box / (cutoff + skin))
-    # Cells pay off for many particles; never build more cells than ~8 per slot.
-    use_cells = (not all_pairs and config.capacity > 256 and bool(np.all(cells >= 3))
-                 and float(np.prod(cells)) <= 8.0 * config.capacity + 64)
+    cutoff, skin, all_pairs, use_cells = _layout(config, state, cutoff, skin)
     mult = capacity_multiplier or config.neighbor_capacity_multiplier
     fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
                       str(state.position.dtype))
@@ -257,6 +244,44 @@ def allocate(
 
 
 _CELL_FNS: dict = {}
+
+
+def _layout(config: Config, state: ParticleState, cutoff, skin):
+    """``(cutoff, skin, all_pairs, use_cells)`` of the list :func:`allocate` builds
+    for ``state`` with these arguments (host)."""
+    box = np.asarray(config.box, dtype=np.float64)
+    chosen = cutoff or config.cutoff
+    cutoff = float(chosen or required_cutoff(config, state))
+    skin = float(skin or config.skin or default_skin(config, cutoff))
+    diag = float(np.linalg.norm(box))
+    # Up to SMALL slots every pair is listed (at most ~2000 pairs): no cutoff to
+    # outgrow, however fast the bodies or large the agglomerates become.
+    all_pairs = cutoff + skin >= diag or (chosen is None and config.capacity <= SMALL)
+    if all_pairs:
+        cutoff = diag * 1.001
+        skin = 0.0
+    cells = np.floor(box / (cutoff + skin))
+    # Cells pay off for many particles; never build more cells than ~8 per slot.
+    use_cells = (not all_pairs and config.capacity > 256 and bool(np.all(cells >= 3))
+                 and float(np.prod(cells)) <= 8.0 * config.capacity + 64)
+    return cutoff, skin, all_pairs, use_cells
+
+
+def check_list_sizes(config: Config, members, cutoff: float, skin: float | None = None,
+                     capacity_multiplier: float | None = None,
+                     extra_capacity: int | None = None) -> None:
+    """The :class:`ConfigError` of :func:`allocate` for the first of ``members``
+    (states) whose list, with these arguments, jax-md could not build (too many
+    candidate pairs for an int32 index), naming the member; before any is built
+    (host; :func:`jaxcoh.ensemble.allocate`, whose members share one cutoff)."""
+    mult = capacity_multiplier or config.neighbor_capacity_multiplier
+    extra = 1 if extra_capacity is None else extra_capacity
+    for i, s in enumerate(members):
+        c, k, all_pairs, use_cells = _layout(config, s, cutoff, skin)
+        try:
+            _check_rebuild_size(config, s, c, k, mult, extra, use_cells, all_pairs)
+        except ConfigError as err:
+            raise ConfigError(f"ensemble member {i}: {err}") from None
 
 
 # ------------------------------------------------------- the rebuild on sorted cells

@@ -240,6 +240,43 @@ def test_a_list_too_large_for_int32_indices_is_a_config_error(monkeypatch):
     assert f"{entries - 1}" in text and "smaller dt" in text, text
 
 
+def test_an_ensemble_member_whose_list_is_too_large_is_named(monkeypatch):
+    """ensemble.allocate checks every member's list, not only the first's: with the
+    limit between the two members' candidate counts (the second member's bodies
+    crowd into an eighth of the box), the ensemble is refused, naming member 1,
+    before any list is built; at the second's count it is built."""
+    from jaxcoh import ensemble, initial, neighbors
+
+    cfg, spread = _gas(400, 3, 4e-5)
+    rng = np.random.default_rng(1)
+    r = np.full(400, 0.5e-6)
+    pos = initial.place(r, cfg.box, rng, method="random",
+                        region=((0.0,) * 3, (2e-5,) * 3))
+    crowded = jc.init_state(cfg, jc.Params.tio2(3), pos, r,
+                            velocity=rng.normal(0, 0.05, (400, 3)))
+    members = [spread, crowded]
+    cutoff = max(neighbors.required_cutoff(cfg, s) for s in members)
+    radius = cutoff + neighbors.default_skin(cfg, cutoff)
+    counts = [neighbors.rebuild_candidates(cfg, s, radius,
+                                           cfg.neighbor_capacity_multiplier, 1,
+                                           True)[0] for s in members]
+    assert counts[0] < counts[1], counts
+    batch = ensemble.stack(members)
+    built = []
+    monkeypatch.setattr(neighbors, "_neighbor_fn",
+                        lambda *a, f=neighbors._neighbor_fn: built.append(a) or f(*a))
+    monkeypatch.setattr(neighbors, "INDEX_MAX", counts[1] - 1)
+    with pytest.raises(jc.ConfigError) as info:
+        ensemble.allocate(cfg, batch)
+    text = str(info.value)
+    assert text.startswith("ensemble member 1: "), text
+    assert f"400 x {counts[1] // 400} = {counts[1]:.3g} candidate pairs" in text, text
+    assert built == []  # refused before any list was built
+    monkeypatch.setattr(neighbors, "INDEX_MAX", counts[1])
+    lists = ensemble.allocate(cfg, batch)
+    assert np.shape(lists.idx)[0] == 2 and built
+
+
 def test_a_list_without_cells_counts_every_slot(monkeypatch):
     """Without a cell list (at most 256 slots here; also fewer than 3 cells a side,
     or more than ~8 cells a slot) each body is tried against every slot: N^2
