@@ -104,6 +104,14 @@ def test_run_recovers_from_neighbour_overflow():
                         max_reallocations=0)
 
 
+def _flying_into_a_row():
+    """SPREAD's 8 spheres, each flying to its place in a row 0.022 m apart (18 pairs
+    within the list radius), reached in 0.15 s."""
+    target = 0.5 + 2.2 * R * (np.arange(8) - 3.5)
+    vel = np.stack([(target - SPREAD[:, 0]) / 0.15, np.zeros(8)], axis=1)
+    return jc.init_state(CFG, P, SPREAD, R, velocity=vel)
+
+
 def test_run_grows_the_list_past_twice_its_start_need_within_one_chunk():
     """A chunk whose neighbour need outgrows twice its start's: 8 spheres 0.11 m
     apart (no pair within the 0.08 m list radius: a buffer of 8 slots) fly into a
@@ -113,9 +121,7 @@ def test_run_grows_the_list_past_twice_its_start_need_within_one_chunk():
     dropped), momentum conserved. A regrowth that only adds half the buffer per
     body to the start's need stays at 8 slots and gives up after max_reallocations;
     the extra slots now double when the same chunk overflows again."""
-    target = 0.5 + 2.2 * R * (np.arange(8) - 3.5)
-    vel = np.stack([(target - SPREAD[:, 0]) / 0.15, np.zeros(8)], axis=1)
-    st = jc.init_state(CFG, P, SPREAD, R, velocity=vel)
+    st = _flying_into_a_row()
     lst = jc.allocate(CFG, st)
     assert lst.idx.shape[1] == 8
     res = jc.simulate.run(CFG, P, st, 200, chunk_steps=200, record_every=0)
@@ -129,7 +135,7 @@ def test_run_grows_the_list_past_twice_its_start_need_within_one_chunk():
     for f in ("position", "velocity"):
         assert_same_to_rounding(np.asarray(getattr(res.state, f)),
                                 np.asarray(getattr(ref.state, f)), f)
-    p0 = np.sum(np.asarray(st.mass)[:, None] * vel, axis=0)
+    p0 = np.sum(np.asarray(st.mass)[:, None] * np.asarray(st.velocity), axis=0)
     p1 = np.sum(np.asarray(res.state.mass)[:, None] * np.asarray(res.state.velocity),
                 axis=0)
     np.testing.assert_allclose(p1, p0, rtol=1e-12, atol=1e-12 * np.abs(p0).max())
@@ -143,9 +149,7 @@ def test_ensemble_grows_the_list_past_twice_its_start_need_within_one_chunk():
     start. Without the doubling: EnsembleOverflow after 8 reallocations."""
     from jaxcoh import ensemble as en
 
-    target = 0.5 + 2.2 * R * (np.arange(8) - 3.5)
-    vel = np.stack([(target - SPREAD[:, 0]) / 0.15, np.zeros(8)], axis=1)
-    st = jc.init_state(CFG, P, SPREAD, R, velocity=vel)
+    st = _flying_into_a_row()
     ens = en.run(CFG, P, en.stack([st]), 200, chunk_steps=200, record_every=0,
                  devices=jax.devices()[:1])
     assert len(ens.reallocations) >= 2
