@@ -139,10 +139,16 @@ def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_
     n_prim = update(b.n_primary,
                     jnp.where(keep_i, n_i + n_j, jnp.where(keep_j, 0, n_i)),
                     jnp.where(keep_j, n_i + n_j, jnp.where(keep_i, 0, n_j)))
-    dead = update(jnp.zeros_like(b.alive), keep_j, keep_i)
     j_c = jnp.where(acc_pair, out.j_c, 0.0)
-    cohesive = tally.cohesive + update(jnp.zeros_like(tally.cohesive), j_c, j_c)
-    b = b.replace(alive=b.alive & ~dead, n_primary=n_prim, **upd)
+    if owner is not None:
+        dead = update(jnp.zeros_like(b.alive), keep_j, keep_i)
+        alive = b.alive & ~dead
+        cohesive = tally.cohesive + update(jnp.zeros_like(tally.cohesive), j_c, j_c)
+    else:  # the events' rows alone (no pass over every body for each page)
+        alive = update(b.alive, b.alive[pi] & ~keep_j, b.alive[pj] & ~keep_i)
+        cohesive = update(tally.cohesive, tally.cohesive[pi] + j_c,
+                          tally.cohesive[pj] + j_c)
+    b = b.replace(alive=alive, n_primary=n_prim, **upd)
     tally = tally.replace(
         pair_collisions=tally.pair_collisions + _count(acc_pair),
         pair_resting=tally.pair_resting + _count(acc_pair & out.resting),
@@ -243,9 +249,10 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
     that hold candidates (a loop up to the count; forwards only): the times of
     impact page by page, the schedule on the whole buffer (the pages beyond the
     count hold no candidate: inf), then the response on the accepted events alone,
-    compacted into pages of ``page``. Every body is in at most one accepted event,
-    so a page changes only bodies no other page changes, and the results are the
-    whole buffer's."""
+    compacted into pages of :data:`EVENT_PAGE` (each writes its events' rows of the
+    bodies and tallies alone, never a pass over every body). Every body is in at
+    most one accepted event, so a page changes only bodies no other page changes,
+    and the results are the whole buffer's."""
     n = b.x.shape[0]
     size = cand.size
     used = (jnp.minimum(cand.count, size) + page - 1) // page
@@ -288,11 +295,15 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
                                          schedule_on(size), None)
     n_pair = _count(acc_pair)
 
-    local = jnp.arange(page, dtype=jnp.int32)
+    # The accepted events are far fewer than the candidates (the reference case at
+    # N = 3e4: ~150 merges and collisions a step among 7500-slot pages): they are
+    # responded to in pages of their own size.
+    epage = min(page, EVENT_PAGE)
+    local = jnp.arange(epage, dtype=jnp.int32)
 
     def apply_page(running, carry):
         p, b, tally, soft_all = carry
-        q = p * page + local
+        q = p * epage + local
         rows_k = jnp.minimum(broad.search(running, q + 1), size - 1)
         acc = q < n_pair
         c = broad.Pairs(i=cand.i[rows_k], j=cand.j[rows_k], valid=acc, count=n_pair)
@@ -308,12 +319,17 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
         # is the first with a running count of q): the response runs on them alone.
         running = broad.running_count(acc_pair)
         _, b, tally, soft = jax.lax.while_loop(
-            lambda c: c[0] * page < n_pair, functools.partial(apply_page, running),
+            lambda c: c[0] * epage < n_pair, functools.partial(apply_page, running),
             (jnp.int32(0), b, tally, jnp.zeros((size,), b.x.dtype)))
         return b, tally.replace(merges_soft=tally.merges_soft + jnp.sum(soft))
 
     b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
     return b, tally, pmin, owner, n_pair
+
+
+#: The accepted pair events of a paged round are responded to in pages of at most
+#: this many (:func:`_paged_pairs`).
+EVENT_PAGE = 256
 
 
 def may_reach_wall(x, u, alpha, radius, tp, alive, box, dt):
