@@ -294,6 +294,12 @@ def _pad_and_stack(config, members, lists, cutoff, skin, mult, extra):
         extra = more
     template = _shared_statics(config, template, mult, members[t].position.dtype)
     w = template.nl.max_occupancy
+    if getattr(template.rebuild, "sorted_cells", None) is not None:
+        # One rebuild for every member: its runs as wide as the fullest member's.
+        template = dataclasses.replace(template, rebuild=nb.cells_rebuild(
+            config, [m.position for m in members], template.radius, w,
+            template.nl.cell_list_capacity, mult or config.neighbor_capacity_multiplier,
+            1 if extra is None else extra))
     pad_value = config.capacity
 
     def conform(nl: nb.Neighbors) -> nb.Neighbors:

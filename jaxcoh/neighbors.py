@@ -20,6 +20,7 @@ import dataclasses
 import functools
 import importlib
 import importlib.util
+import itertools
 import sys
 import types
 import warnings
@@ -224,12 +225,9 @@ def allocate(
     if all_pairs:
         rebuild = None
     elif use_cells:
-        # A run of three cells holds at most three times jax-md's cell capacity
-        # (the fullest cell at the allocation times the multiplier, plus the extra
-        # slots): the rebuild overflows only where jax-md's cell list would.
-        rebuild = sorted_cells_rebuild(tuple(box.tolist()), cutoff + skin,
-                                       config.capacity, nl.max_occupancy,
-                                       3 * nl.cell_list_capacity)
+        rebuild = cells_rebuild(config, [state.position], cutoff + skin,
+                                nl.max_occupancy, nl.cell_list_capacity, mult,
+                                extra_capacity)
     else:
         rebuild = _neighbor_fn(tuple(box.tolist()), cutoff + skin, 0.0, mult, use_cells,
                                str(state.position.dtype)).update
@@ -293,47 +291,85 @@ def _cells(box, radius):
     return side, box / side
 
 
-def row_capacity(positions, box, radius: float, mult: float, extra: int) -> int:
-    """The most bodies in three consecutive cells along the first axis (the longest
-    run of :func:`sorted_cells_rebuild`) over ``positions`` (one array per list),
-    times ``mult``, plus ``extra`` (host). ``allocate`` gives the rebuild three times
-    jax-md's cell capacity, which is at least this with the same ``mult`` and
-    ``extra`` (>= 1), and slack for cells that fill up between reallocations."""
-    side, width = _cells(box, radius)
+def row_capacity(positions, box, radius: float, mult: float, extra: int,
+                 split: int = 1) -> int:
+    """The most bodies in ``2 split + 1`` consecutive cells (of ``radius / split``)
+    along the first axis (the longest run of :func:`sorted_cells_rebuild`) over
+    ``positions`` (one array per list), times ``mult``, plus ``extra`` (host).
+    With ``split = 1`` ``allocate`` gives the rebuild three times jax-md's cell
+    capacity, which is at least this with the same ``mult`` and ``extra`` (>= 1),
+    and slack for cells that fill up between reallocations."""
+    side, width = _cells(box, radius / split)
     most = 1
     for x in positions:
         x = np.asarray(x, dtype=np.float64)
         k = np.clip(np.floor(x / width), 0, side - 1).astype(np.int64)
         grid = np.bincount(np.ravel_multi_index(tuple(k.T[::-1]), tuple(side[::-1])),
                            minlength=int(np.prod(side))).reshape(tuple(side[::-1]))
-        pad = np.pad(grid, [(0, 0)] * (grid.ndim - 1) + [(1, 1)])
-        most = max(most, int((pad[..., :-2] + pad[..., 1:-1] + pad[..., 2:]).max()))
+        pad = np.pad(grid, [(0, 0)] * (grid.ndim - 1) + [(split, split)])
+        n0 = grid.shape[-1]
+        run = sum(pad[..., o:o + n0] for o in range(2 * split + 1))
+        most = max(most, int(run.max()))
     return int(most * mult) + int(extra)
 
 
-def _half_stencil(dim: int) -> np.ndarray:
-    """Offsets over axes 1.. of the rows of cells a body is paired with, its own row
-    first: each unordered pair of neighbouring rows once (the rows above it in the
-    slowest axis that differs), so each pair of bodies is found from one side."""
-    if dim == 2:
-        return np.array([[0], [1]])
-    return np.array([[0, 0], [1, 0], [-1, 1], [0, 1], [1, 1]])
+def _half_stencil(dim: int, split: int = 1) -> np.ndarray:
+    """Offsets over axes 1.. (within ``split`` cells) of the rows of cells a body is
+    paired with, its own row first: each unordered pair of neighbouring rows once
+    (the rows above it in the slowest axis that differs), so each pair of bodies is
+    found from one side. ``split = 1``: 2 rows in 2-D, 5 in 3-D; 2: 3 and 13."""
+    offsets = [o for o in itertools.product(range(-split, split + 1), repeat=dim - 1)
+               if any(o) and [c for c in o if c][-1] > 0]
+    return np.array([(0,) * (dim - 1)] + sorted(offsets, key=lambda o: o[::-1]))
+
+
+#: A rebuild on cells of half the list radius (runs of five of them, 13 rows in
+#: 3-D) gets this slack over the longest run at its allocation (times the buffer's
+#: multiplier), where one on cells of the radius gets three times jax-md's cell
+#: capacity (:func:`cells_rebuild`).
+SPLIT_SLACK = 1.2
+
+
+def cells_rebuild(config: Config, positions, radius: float, max_pairs: int,
+                  cell_capacity: int, mult: float, extra: int):
+    """The :func:`sorted_cells_rebuild` of a list of radius ``radius`` for the bodies
+    at ``positions`` (one array per list that shares it: an ensemble's members), on
+    the cells that give it fewer entries to try (host).
+
+    Cells of the radius (``split = 1``): runs of three cells, three times jax-md's
+    ``cell_capacity`` wide (the fullest cell at the allocation times the
+    multiplier, plus the extra slots): the rebuild overflows only where jax-md's
+    cell list would. Cells of half of it (``split = 2``): runs of five, as wide as
+    the longest run at the allocation times ``mult`` and :data:`SPLIT_SLACK`, plus
+    three times ``extra``; a body tries 13 runs in 3-D (3 in 2-D) instead of 5 (2),
+    but of a volume of 8.1 r^3 (3.75 r^2) instead of 15 r^3 (6 r^2): chosen when
+    rows x width is smaller (dense cells: the reference case's 3-D list at
+    N = 1e5, 46 bodies a cell, 291 -> 63 wide, 1455 -> 819 entries a body)."""
+    box = tuple(float(b) for b in config.box)
+    dim = len(box)
+    wide = 3 * int(cell_capacity)
+    half = row_capacity(positions, box, radius, mult * SPLIT_SLACK, 3 * int(extra), 2)
+    split, width = 1, wide
+    if len(_half_stencil(dim, 2)) * half < len(_half_stencil(dim, 1)) * wide:
+        split, width = 2, half
+    return sorted_cells_rebuild(box, radius, config.capacity, max_pairs, width, split)
 
 
 @functools.lru_cache(maxsize=64)
 def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: int,
-                         width: int):
+                         width: int, split: int = 1):
     """``rebuild(position, nl) -> nl``: jax-md's list ``nl`` rebuilt for ``position``
     with every pair (i < j) closer than ``radius`` (the list radius), the same pairs
     as jax-md's own rebuild of that list, 1.3-2.5x faster (``benchmarks/rebuild.py``:
     2-D 1.33x and 1.75x at N = 1e4 and 1e5, 3-D 2.28x and 2.48x).
 
-    The bodies are sorted by cell (cells of at least ``radius``, the first axis
-    fastest), so the bodies of three consecutive cells along the first axis are one
-    contiguous run of the sorted order. A body is paired with the bodies after it in
-    its own run and with those of the runs of the half stencil above it
-    (:func:`_half_stencil`: 2 runs in 2-D, 5 in 3-D, where jax-md's cell list tries
-    3^dim cells of its cell capacity); ``width`` (static) bounds a run
+    The bodies are sorted by cell (cells of at least ``radius / split``, the first
+    axis fastest), so the bodies of ``2 split + 1`` consecutive cells along the first
+    axis are one contiguous run of the sorted order. A body is paired with the bodies
+    after it in its own run and with those of the runs of the half stencil above it
+    (:func:`_half_stencil`: with ``split = 1`` 2 runs in 2-D, 5 in 3-D, where
+    jax-md's cell list tries 3^dim cells of its cell capacity; with 2, 3 and 13
+    runs of cells half as wide, :func:`cells_rebuild`); ``width`` (static) bounds a run
     (:func:`row_capacity` is the need). Then one pass compacts the pairs in the
     buffer's order (by body in sorted order). A run longer than ``width`` sets jax-md's
     ``CELL_LIST_OVERFLOW``, more pairs than ``max_pairs`` its
@@ -344,11 +380,11 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
     """
     partition, _ = jax_md_modules()
     pec = partition.PartitionErrorCode
-    side, cell = _cells(box, radius)
+    side, cell = _cells(box, radius / split)
     dim = len(side)
     stride = np.cumprod(np.concatenate([[1], side[:-1]])).astype(np.int64)
     n_cells = int(np.prod(side))
-    rows = _half_stencil(dim)
+    rows = _half_stencil(dim, split)
     r2 = float(radius) ** 2
 
     def rebuild(position, nl):
@@ -362,13 +398,14 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
         ks, xs = k[order], x[order]
         count = jnp.zeros(n_cells, i32).at[cell_of].add(1)
         start = jnp.concatenate([jnp.zeros(1, i32), jnp.cumsum(count, dtype=i32)])
-        # Each sorted body's runs: cells k0 - 1 .. k0 + 1 of the rows of the stencil.
+        # Each sorted body's runs: cells k0 - split .. k0 + split of the rows of the
+        # stencil.
         up = ks[:, None, 1:] + jnp.asarray(rows, i32)[None]
         inside = jnp.all((up >= 0) & (up < jnp.asarray(side[1:], i32)), axis=-1)
         row0 = jnp.sum(jnp.clip(up, 0, jnp.asarray(side[1:] - 1, i32)) *
                        jnp.asarray(stride[1:], i32), axis=-1)
-        lo = start[row0 + jnp.maximum(ks[:, :1] - 1, 0)]
-        hi = start[row0 + jnp.minimum(ks[:, :1] + 1, side[0] - 1) + 1]
+        lo = start[row0 + jnp.maximum(ks[:, :1] - split, 0)]
+        hi = start[row0 + jnp.minimum(ks[:, :1] + split, side[0] - 1) + 1]
         lo = lo.at[:, 0].set(jnp.arange(1, n + 1, dtype=i32))  # own run: after self
         hi = jnp.where(inside, hi, lo)
         q = lo[:, :, None] + jnp.arange(width, dtype=i32)
@@ -390,6 +427,7 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
                                    reference_position=position, error=err)
 
     rebuild.sorted_cells = (box, radius, capacity, width)
+    rebuild.split = split
     return rebuild
 
 

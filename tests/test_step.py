@@ -1,6 +1,8 @@
 """The step as a whole: neighbours, jit/vmap/recompilation, dense boxes, piles,
 finite-difference gradients through multi-particle collisions (issue: core engine)."""
 
+import itertools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -150,9 +152,17 @@ def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
     cfg = jc.Config(dim=dim, box=box, dt=1e-3, capacity=n)
     st = jc.init_state(cfg, jc.Params.tio2(dim=dim), initial.place(r, box, rng=dim), r)
     lst = jc.allocate(cfg, st, cutoff=cut, skin=skin)
-    assert lst.rebuild.sorted_cells == (box, cut + skin, n, 3 * lst.nl.cell_list_capacity)
-    assert 3 * lst.nl.cell_list_capacity >= nb.row_capacity(
-        [st.position], box, cut + skin, cfg.neighbor_capacity_multiplier, 1)
+    # The allocation's rebuild: on the cells (of the list radius, or of half of it)
+    # whose rows x run width is the smaller.
+    mult = cfg.neighbor_capacity_multiplier
+    wide = 3 * lst.nl.cell_list_capacity
+    half = nb.row_capacity([st.position], box, cut + skin, mult * nb.SPLIT_SLACK, 3, 2)
+    assert wide >= nb.row_capacity([st.position], box, cut + skin, mult, 1)
+    entries = {1: len(nb._half_stencil(dim, 1)) * wide,
+               2: len(nb._half_stencil(dim, 2)) * half}
+    split = min(entries, key=entries.get)
+    assert lst.rebuild.split == split
+    assert lst.rebuild.sorted_cells == (box, cut + skin, n, {1: wide, 2: half}[split])
     rng = np.random.default_rng(dim)
     centres = rng.uniform(0, 1, (6, dim))
     x = centres[rng.integers(0, 6, n)] + rng.normal(0, 0.03, (n, dim))
@@ -160,28 +170,31 @@ def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
     x[20:30] = rng.uniform(-0.05, 1.05, (10, dim))   # a few outside the box
     x[30:35] = 1.0                                   # on the far faces
     checked = 0
-    for radius in (cut + skin, 0.3, 0.9):     # 14, 3 and 1 cells a side
+    for radius, split, dtype in itertools.product(
+            (cut + skin, 0.3, 0.9),           # 14, 3 and 1 cells a side (28, 6, 2 split)
+            (1, 2), (np.float64, np.float32)):
         want = nb.brute_force_pairs(x, radius)
-        for dtype in (np.float64, np.float32):
-            xd = jnp.asarray(x, dtype)
-            width = nb.row_capacity([xd], box, radius, 1.0, 0)  # just fits
-            fits = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, width)
-            out = jax.jit(fits)(xd, lst.nl)
-            assert not bool(out.did_buffer_overflow)
-            idx = np.asarray(out.idx)
-            assert idx.shape == (2, len(want) + 7)
-            got = list(zip(idx[0][:len(want)].tolist(), idx[1][:len(want)].tolist(),
-                           strict=True))
-            assert set(got) == nb.brute_force_pairs(np.asarray(xd, np.float64), radius)
-            assert len(set(got)) == len(got) and all(i < j for i, j in got)
-            assert np.all(idx[:, len(want):] == n)
-            np.testing.assert_array_equal(np.asarray(out.reference_position), xd)
-            checked += 1
-    short_row = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, 8)
-    short_buf = nb.sorted_cells_rebuild(box, radius, n, len(want) - 1, width)
-    assert bool(jax.jit(short_row)(xd, lst.nl).did_buffer_overflow)
-    assert bool(jax.jit(short_buf)(xd, lst.nl).did_buffer_overflow)
-    assert checked == 6
+        xd = jnp.asarray(x, dtype)
+        width = nb.row_capacity([xd], box, radius, 1.0, 0, split)  # just fits
+        fits = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, width, split)
+        out = jax.jit(fits)(xd, lst.nl)
+        assert not bool(out.did_buffer_overflow)
+        idx = np.asarray(out.idx)
+        assert idx.shape == (2, len(want) + 7)
+        got = list(zip(idx[0][:len(want)].tolist(), idx[1][:len(want)].tolist(),
+                       strict=True))
+        assert set(got) == nb.brute_force_pairs(np.asarray(xd, np.float64), radius)
+        assert len(set(got)) == len(got) and all(i < j for i, j in got)
+        assert np.all(idx[:, len(want):] == n)
+        np.testing.assert_array_equal(np.asarray(out.reference_position), xd)
+        checked += 1
+    for split in (1, 2):
+        width = nb.row_capacity([xd], box, radius, 1.0, 0, split)
+        short_row = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, 8, split)
+        short_buf = nb.sorted_cells_rebuild(box, radius, n, len(want) - 1, width, split)
+        assert bool(jax.jit(short_row)(xd, lst.nl).did_buffer_overflow)
+        assert bool(jax.jit(short_buf)(xd, lst.nl).did_buffer_overflow)
+    assert checked == 12
 
 
 def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above(monkeypatch):
@@ -324,16 +337,16 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
     of 141; Brownian, at 1 m/s rms, 1100 slots, pages of 138, all 8 of them used at the
     start, the last one starting 4 slots early so that it overlaps the one before it: a
     round that skipped that page fails here) holds candidates in several pages of the
-    buffer at the start and in one by the end. The rollout, its event counts and its
-    forward-mode derivative in e (whole buffer when differentiated) equal those of the
-    same step without pages (PAGE_FROM above the buffer): the event counts exactly, the
-    state and the tallies to rounding, deterministic or Brownian (each pair's bridge
-    draw read from its page). The two are different XLA programs, and XLA:CPU fuses the
-    same arithmetic differently in them, so a few values differ in the last bits (2-4 of
-    the 96 positions by 1-2 ulp in the runs tried; which ones, if any, changes with the
-    program around the step; once, a velocity that cancels to 0.0 in one came out
-    1.1e-19 m/s in the other, so each field is compared to 1e-12 of its own largest
-    value as well)."""
+    buffer at the start and in one by the end, its accepted events in pages of 5. The
+    rollout, its event counts and its forward-mode derivative in e (whole buffer when
+    differentiated) equal those of the same step without pages (PAGE_FROM above the
+    buffer): the event counts exactly, the state and the tallies to rounding,
+    deterministic or Brownian (each pair's bridge draw read from its page). The two are
+    different XLA programs, and XLA:CPU fuses the same arithmetic differently in them,
+    so a few values differ in the last bits (2-4 of the 96 positions by 1-2 ulp in the
+    runs tried; which ones, if any, changes with the program around the step; once, a
+    velocity that cancels to 0.0 in one came out 1.1e-19 m/s in the other, so each field
+    is compared to 1e-12 of its own largest value as well)."""
     from jaxcoh import events, scenarios
     from jaxcoh.step import make_counts
 
@@ -350,6 +363,7 @@ def test_paged_rounds_give_the_whole_buffers_results(brownian, monkeypatch):
         monkeypatch.setattr(events, "PAGE_FROM", page_from)
         monkeypatch.setattr(events, "WALL_FROM", wall_from)
         monkeypatch.setattr(events, "WALL_PAGE", WALL_PAGE)
+        monkeypatch.setattr(events, "EVENT_PAGE", 5)  # several pages of events a round
         step = jc.make_step(cfg)
 
         def out(e):
