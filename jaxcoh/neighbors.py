@@ -344,7 +344,7 @@ def cells_rebuild(config: Config, positions, radius: float, max_pairs: int,
     three times ``extra``; a body tries 13 runs in 3-D (3 in 2-D) instead of 5 (2),
     but of a volume of 8.1 r^3 (3.75 r^2) instead of 15 r^3 (6 r^2): chosen when
     rows x width is smaller (dense cells: the reference case's 3-D list at
-    N = 1e5, 46 bodies a cell, 291 -> 63 wide, 1455 -> 819 entries a body)."""
+    N = 1e5, 46 bodies a cell, 291 -> 75 wide, 1455 -> 975 entries a body)."""
     box = tuple(float(b) for b in config.box)
     dim = len(box)
     wide = 3 * int(cell_capacity)
