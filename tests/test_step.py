@@ -13,7 +13,12 @@ from jaxcoh import compiling, initial
 from jaxcoh import neighbors as nb
 from jaxcoh.simulate import rollout
 from jaxcoh.step import kinetic_energy, total_momentum
-from tests._util import assert_same_to_rounding, compiled_rollout, no_fluid
+from tests._util import (
+    assert_same_to_rounding,
+    ballistic_config,
+    compiled_rollout,
+    no_fluid,
+)
 
 
 # ---------------------------------------------------------------- neighbour lists
@@ -329,6 +334,39 @@ def test_touching_set_is_every_close_candidate_in_order(count, prefix_from, monk
         np.testing.assert_array_equal(np.asarray(got.i)[:m], i[want[:m]])
         np.testing.assert_array_equal(np.asarray(got.j)[:m], j[want[:m]])
         np.testing.assert_array_equal(np.asarray(got.valid), np.arange(k) < want.size)
+
+
+def test_every_page_of_accepted_events_is_applied(monkeypatch):
+    """One step of one collision round: ten head-on pairs of equal spheres (r = 0.1 m,
+    gap 0.02 m, +-1 m/s, e = 0.5; no fluid, gravity, cohesion or friction) that all
+    meet within it. The round works on pages (PAGE_FROM below the buffer) and
+    responds to its ten accepted events in pages of 3 (EVENT_PAGE): every sphere
+    leaves with -e times its approach velocity (equal masses: v' = -e v), and at the
+    step end each pair is 2r + e (dt - t*) 2v apart, t* = gap / 2v. A round that
+    applied only its first page of events leaves seven pairs flying through each
+    other."""
+    from jaxcoh import events
+
+    n_pairs, r, gap, v, e, dt = 10, 0.1, 0.02, 1.0, 0.5, 0.1
+    y = 0.5 + 0.8 * np.arange(n_pairs)
+    pos = np.concatenate([np.stack([np.full(n_pairs, 3.0), y], 1),
+                          np.stack([np.full(n_pairs, 3.0 + 2 * r + gap), y], 1)])
+    vel = np.concatenate([np.tile([v, 0.0], (n_pairs, 1)),
+                          np.tile([-v, 0.0], (n_pairs, 1))])
+    cfg = ballistic_config(box=(10.0, 10.0), dt=dt, capacity=2 * n_pairs, n_rounds=1,
+                           wall_rounds=0, merge=False)
+    p = no_fluid(gravity=False, restitution=e)
+    st = jc.init_state(cfg, p, pos, np.full(2 * n_pairs, r), velocity=vel)
+    lst = jc.allocate(cfg, st)
+    monkeypatch.setattr(events, "PAGE_FROM", 8)
+    monkeypatch.setattr(events, "EVENT_PAGE", 3)
+    assert events.page_size(cfg.pairs) is not None
+    s, _, info = jax.jit(jc.make_step(cfg))(p, st, lst)
+    assert int(info.pair_collisions) == n_pairs and int(info.status) == 0
+    np.testing.assert_allclose(np.asarray(s.velocity), -e * vel, rtol=1e-9, atol=1e-12)
+    sep = np.asarray(s.position[n_pairs:, 0] - s.position[:n_pairs, 0])
+    t_star = gap / (2 * v)
+    np.testing.assert_allclose(sep, 2 * r + e * 2 * v * (dt - t_star), rtol=1e-9)
 
 
 @pytest.mark.parametrize("brownian", [False, True])
