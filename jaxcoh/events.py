@@ -140,14 +140,10 @@ def apply_pairs(config, law, params, path, b: Bodies, ri, rj, cand, t_pair, acc_
                     jnp.where(keep_i, n_i + n_j, jnp.where(keep_j, 0, n_i)),
                     jnp.where(keep_j, n_i + n_j, jnp.where(keep_i, 0, n_j)))
     j_c = jnp.where(acc_pair, out.j_c, 0.0)
-    if owner is not None:
-        dead = update(jnp.zeros_like(b.alive), keep_j, keep_i)
-        alive = b.alive & ~dead
-        cohesive = tally.cohesive + update(jnp.zeros_like(tally.cohesive), j_c, j_c)
-    else:  # the events' rows alone (no pass over every body for each page)
-        alive = update(b.alive, b.alive[pi] & ~keep_j, b.alive[pj] & ~keep_i)
-        cohesive = update(tally.cohesive, tally.cohesive[pi] + j_c,
-                          tally.cohesive[pj] + j_c)
+    # Like every other field, the events' rows (no extra pass over every body, which
+    # a page of events among many bodies would pay once per page).
+    alive = update(b.alive, b.alive[pi] & ~keep_j, b.alive[pj] & ~keep_i)
+    cohesive = update(tally.cohesive, tally.cohesive[pi] + j_c, tally.cohesive[pj] + j_c)
     b = b.replace(alive=alive, n_primary=n_prim, **upd)
     tally = tally.replace(
         pair_collisions=tally.pair_collisions + _count(acc_pair),
