@@ -386,6 +386,13 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
     n_cells = int(np.prod(side))
     rows = _half_stencil(dim, split)
     r2 = float(radius) ** 2
+    if capacity * len(rows) * width > INDEX_MAX:
+        raise ConfigError(
+            f"the neighbour list of {capacity} bodies cannot be rebuilt: {len(rows)} "
+            f"runs of up to {width} bodies each = {capacity * len(rows) * width:.3g} "
+            f"candidate pairs, more than the {INDEX_MAX} an int32 index holds. Shorten "
+            f"the list radius ({radius:.3g} m: a smaller dt, or config.skin / "
+            f"config.cutoff), or split the bodies over several boxes (an ensemble).")
 
     def rebuild(position, nl):
         x = jax.lax.stop_gradient(position)
@@ -416,11 +423,18 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
         first = jnp.cumsum(per, dtype=i32) - per
         slot = jnp.where(near, first[:, None] + jnp.cumsum(near, axis=1, dtype=i32) - 1,
                          max_pairs)
-        a = jnp.broadcast_to(order[:, None], slot.shape)
-        b = order[qc.reshape(n, -1)]
-        pad = jnp.full((2, max_pairs), capacity, i32)
-        idx = pad.at[:, slot].set(jnp.stack([jnp.minimum(a, b), jnp.maximum(a, b)]),
-                                  mode="drop")
+        # One int32 scatter of the listed entries' numbers (a tenth of the entries are
+        # listed), then the two bodies of the listed entries alone, not of every entry:
+        # the same list, 1.05-1.15x faster at N = 1e4 and 1e5 (benchmarks/README.md).
+        entries = n * near.shape[1]
+        ent = jnp.full(max_pairs, entries, i32).at[slot.reshape(-1)].set(
+            jnp.arange(entries, dtype=i32), mode="drop")
+        listed = ent < entries
+        ent = jnp.minimum(ent, entries - 1)
+        a = order[ent // near.shape[1]]
+        b = order[qc.reshape(-1)[ent]]
+        idx = jnp.where(listed, jnp.stack([jnp.minimum(a, b), jnp.maximum(a, b)]),
+                        capacity)
         err = nl.error.update(pec.NEIGHBOR_LIST_OVERFLOW, first[-1] + per[-1] > max_pairs)
         err = err.update(pec.CELL_LIST_OVERFLOW, jnp.any(hi - lo > width))
         return dataclasses.replace(nl, idx=idx.astype(nl.idx.dtype),
