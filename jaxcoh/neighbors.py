@@ -144,7 +144,8 @@ class Neighbors:
             if reach is None or self.rebuild is None:
                 return dataclasses.replace(self, nl=self.nl.update(position))
             need = needs_rebuild(position, self.nl.reference_position, reach,
-                                 self.radius)
+                                 self.radius, movers=hasattr(self.rebuild,
+                                                             "sorted_cells"))
             nl = jax.lax.cond(need, lambda nl: self.rebuild(position, nl),
                               lambda nl: nl, self.nl)
             return dataclasses.replace(self, nl=nl)
@@ -158,7 +159,11 @@ jax.tree_util.register_dataclass(
 REBUILD_MARGIN = 1e-5
 
 
-def needs_rebuild(position, reference, reach, radius):
+#: The most bodies :func:`needs_rebuild` checks pair by pair (the "movers").
+MOVERS = 256
+
+
+def needs_rebuild(position, reference, reach, radius, movers: bool = False):
     """Whether a list built at ``reference`` with list radius ``radius`` may miss a
     pair that can touch this step (inside jit; no gradient flows through it).
 
@@ -166,16 +171,47 @@ def needs_rebuild(position, reference, reach, radius):
     so it is now at least ``radius - d_a - d_b`` apart (d: each body's move since
     the build). It can touch within the step only if its distance is at most
     ``reach_a + reach_b`` (radii plus in-step travel, as
-    :func:`jaxcoh.broad.candidates` tests). So the list is complete while the two
-    largest ``d + reach`` over the bodies sum to less than ``radius`` (less a
-    relative :data:`REBUILD_MARGIN`).
+    :func:`jaxcoh.broad.candidates` tests). So such a pair has
+    ``q_a + q_b >= radius``, ``q = d + reach``, and the list is complete while the
+    two largest ``q`` over the bodies sum to less than ``radius`` (less a relative
+    :data:`REBUILD_MARGIN`).
+
+    With ``movers`` (lists rebuilt on sorted cells, :func:`sorted_cells_rebuild`:
+    more than 256 slots, where a rebuild costs many steps), past that bound: both
+    bodies of such a pair have ``q >= radius - max q`` (the movers), and while there
+    are at most :data:`MOVERS` of them the list is rebuilt only if two movers with
+    ``q_a + q_b >= radius`` are within ``reach_a + reach_b`` of each other now (the
+    same bound, pair by pair). Merges move bodies far (a merged body jumps to its
+    centre of mass) but apart: the reference case at N = 1e5 rebuilt at step 17 of
+    30 (one step of 2-3 s against 0.15-0.35 s) with 17 movers, none near another,
+    and now keeps its list. Smaller lists keep the bound alone (their rebuild is
+    cheap, and a list that is short of room overflows at the earliest step).
     """
     x = jax.lax.stop_gradient(position)
+    reach = jax.lax.stop_gradient(reach)
+    n = x.shape[0]
     d = jnp.sqrt(jnp.sum((x - reference) ** 2, axis=-1))
-    q = jnp.where(reach > 0, d + jax.lax.stop_gradient(reach), 0.0)
+    q = jnp.where(reach > 0, d + reach, 0.0)
     first = jnp.argmax(q)
-    top2 = q[first] + jnp.max(jnp.where(jnp.arange(q.shape[0]) == first, 0.0, q))
-    return ~(top2 < (1.0 - REBUILD_MARGIN) * radius)
+    top2 = q[first] + jnp.max(jnp.where(jnp.arange(n) == first, 0.0, q))
+    bound = (1.0 - REBUILD_MARGIN) * radius
+    k = min(n, MOVERS)
+
+    def movers_meet(_):
+        mover = (q >= bound - q[first]) & (reach > 0)
+        (m,) = jnp.nonzero(mover, size=k, fill_value=n)
+        ok = m < n
+        m = jnp.minimum(m, n - 1)
+        xm, qm, rm = x[m], q[m], reach[m]
+        d2 = jnp.sum((xm[:, None] - xm[None]) ** 2, axis=-1)
+        near = d2 <= ((rm[:, None] + rm[None]) * (1.0 + REBUILD_MARGIN)) ** 2
+        meet = (near & (qm[:, None] + qm[None] >= bound) & ok[:, None] & ok[None] &
+                ~jnp.eye(k, dtype=bool))
+        return (jnp.sum(mover) > k) | jnp.any(meet)
+
+    if not movers:
+        return ~(top2 < bound)
+    return jax.lax.cond(top2 < bound, lambda _: jnp.asarray(False), movers_meet, None)
 
 
 def required_cutoff(config: Config, state: ParticleState, gravity=9.81) -> float:

@@ -141,6 +141,74 @@ def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
     np.testing.assert_array_equal(np.asarray(out.nl.reference_position), pos)
 
 
+def test_far_apart_movers_keep_the_list_and_meeting_movers_rebuild_it(monkeypatch):
+    """needs_rebuild past the two-largest-moves bound: two bodies far apart that each
+    jump 0.6 of the list radius (a merge's jump to a centre of mass; the bound alone
+    rebuilds: 1.2 radius > radius) keep the list, and it holds every pair that can
+    touch (brute force); two bodies not listed together jumping to touching
+    distance of each other rebuild it (the rebuilt list is every pair within the
+    radius); with fewer
+    movers allowed than there are (MOVERS = 1) the far jumps rebuild it too."""
+    n, cut, skin, dim = 400, 0.05, 0.02, 3
+    box = (1.0,) * dim
+    r = np.full(n, 0.004)
+    pos = initial.place(r, box, rng=7)
+    cfg = jc.Config(dim=dim, box=box, dt=1e-3, capacity=n)
+    st = jc.init_state(cfg, jc.Params.tio2(dim=dim), pos, r)
+    lst = jc.allocate(cfg, st, cutoff=cut, skin=skin)
+    radius = lst.radius
+    pos = np.asarray(lst.nl.reference_position)
+    reach = np.full(n, 0.005)
+    a, b = int(np.argmin(pos[:, 0])), int(np.argmax(pos[:, 0]))   # ~1 m apart
+    assert np.linalg.norm(pos[a] - pos[b]) > 10 * radius
+
+    def update(moved):
+        return jax.jit(lambda l, x, q: l.update(x, q))(lst, jnp.asarray(moved),
+                                                       jnp.asarray(reach))
+
+    def can_touch(x):
+        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+        return {(i, j) for i, j in zip(*np.nonzero(np.triu(
+            d <= reach[:, None] + reach[None], k=1)), strict=True)}
+
+    # Jumps of 0.6 radius into space free within the radius (so no other body is
+    # near a mover: the list cannot be short there).
+    free = pos.copy()
+    for k, sign in ((a, 1.0), (b, -1.0)):
+        for u in np.random.default_rng(k).normal(size=(200, dim)):
+            u[0] = sign * abs(u[0])
+            y = pos[k] + 0.6 * radius * u / np.linalg.norm(u)
+            others = np.delete(free, k, axis=0)
+            if (np.all((y > 0.01) & (y < 0.99)) and
+                    np.linalg.norm(others - y, axis=1).min() > 2.5 * 0.005):
+                free[k] = y
+                break
+        assert not np.array_equal(free[k], pos[k])
+    out = update(free)
+    np.testing.assert_array_equal(np.asarray(out.nl.reference_position), pos)  # kept
+    assert can_touch(free) <= nb.listed_pairs(out)
+    # Two bodies 1.05-1.25 radius apart (not listed together) jump towards each
+    # other to 0.009 apart (within their reaches): the only movers, they meet, and
+    # the list is rebuilt.
+    d = np.linalg.norm(pos[:, None] - pos[None], axis=-1)
+    i, j = (int(v[0]) for v in np.nonzero(np.triu((d > 1.05 * radius) &
+                                                   (d < 1.25 * radius), k=1)))
+    assert (i, j) not in nb.listed_pairs(lst)
+    mid, u = (pos[i] + pos[j]) / 2, (pos[j] - pos[i]) / d[i, j]
+    meet = pos.copy()
+    meet[i], meet[j] = mid - 0.0045 * u, mid + 0.0045 * u
+    q = np.linalg.norm(meet - pos, axis=1) + reach
+    assert q[i] + q[j] > radius and np.sum(q >= radius - q.max()) == 2
+    assert (i, j) in can_touch(meet)
+    out = update(meet)
+    np.testing.assert_array_equal(np.asarray(out.nl.reference_position), meet)
+    assert nb.listed_pairs(out) == nb.brute_force_pairs(meet, radius)
+    # More movers than MOVERS: rebuilt, however far apart.
+    monkeypatch.setattr(nb, "MOVERS", 1)
+    out = update(free)
+    np.testing.assert_array_equal(np.asarray(out.nl.reference_position), free)
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
     """neighbors.sorted_cells_rebuild (the step's rebuild of a cell-list list)
