@@ -391,9 +391,15 @@ def cells_rebuild(config: Config, positions, radius: float, max_pairs: int,
     return sorted_cells_rebuild(box, radius, config.capacity, max_pairs, width, split)
 
 
+#: Entries (body, run, place in the run) a block of :func:`sorted_cells_rebuild`
+#: tries at once: 2^23, 8192 bodies of the reference case's 975 (32 MB an int32
+#: array of them).
+BLOCK_ENTRIES = 2**23
+
+
 @functools.lru_cache(maxsize=64)
 def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: int,
-                         width: int, split: int = 1):
+                         width: int, split: int = 1, block: int | None = None):
     """``rebuild(position, nl) -> nl``: jax-md's list ``nl`` rebuilt for ``position``
     with every pair (i < j) closer than ``radius`` (the list radius), the same pairs
     as jax-md's own rebuild of that list, 1.3-2.5x faster (``benchmarks/rebuild.py``:
@@ -406,8 +412,11 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
     (:func:`_half_stencil`: with ``split = 1`` 2 runs in 2-D, 5 in 3-D, where
     jax-md's cell list tries 3^dim cells of its cell capacity; with 2, 3 and 13
     runs of cells half as wide, :func:`cells_rebuild`); ``width`` (static) bounds a run
-    (:func:`row_capacity` is the need). Then one pass compacts the pairs in the
-    buffer's order (by body in sorted order). A run longer than ``width`` sets jax-md's
+    (:func:`row_capacity` is the need). The bodies are taken in blocks (``block``
+    bodies, by default as many as make :data:`BLOCK_ENTRIES` entries), one after
+    another, each writing its pairs to the next slots of the buffer (in the order of
+    the bodies in sorted order), so that memory is that of a block whatever N and
+    the list radius. A run longer than ``width`` sets jax-md's
     ``CELL_LIST_OVERFLOW``, more pairs than ``max_pairs`` its
     ``NEIGHBOR_LIST_OVERFLOW``: both are ``did_buffer_overflow``, the step's
     ``Status.NEIGHBOR_OVERFLOW``, and the driver reallocates (with a new ``width``).
@@ -422,13 +431,6 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
     n_cells = int(np.prod(side))
     rows = _half_stencil(dim, split)
     r2 = float(radius) ** 2
-    if capacity * len(rows) * width > INDEX_MAX:
-        raise ConfigError(
-            f"the neighbour list of {capacity} bodies cannot be rebuilt: {len(rows)} "
-            f"runs of up to {width} bodies each = {capacity * len(rows) * width:.3g} "
-            f"candidate pairs, more than the {INDEX_MAX} an int32 index holds. Shorten "
-            f"the list radius ({radius:.3g} m: a smaller dt, or config.skin / "
-            f"config.cutoff), or split the bodies over several boxes (an ensemble).")
 
     def rebuild(position, nl):
         x = jax.lax.stop_gradient(position)
@@ -451,27 +453,45 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
         hi = start[row0 + jnp.minimum(ks[:, :1] + split, side[0] - 1) + 1]
         lo = lo.at[:, 0].set(jnp.arange(1, n + 1, dtype=i32))  # own run: after self
         hi = jnp.where(inside, hi, lo)
-        q = lo[:, :, None] + jnp.arange(width, dtype=i32)
-        qc = jnp.minimum(q, n - 1)
-        d2 = jnp.sum((xs[qc] - xs[:, None, None, :]) ** 2, axis=-1)
-        near = ((q < hi[:, :, None]) & (d2 < r2)).reshape(n, -1)
-        per = jnp.sum(near, axis=1, dtype=i32)
-        first = jnp.cumsum(per, dtype=i32) - per
-        slot = jnp.where(near, first[:, None] + jnp.cumsum(near, axis=1, dtype=i32) - 1,
-                         max_pairs)
-        # One int32 scatter of the listed entries' numbers (a tenth of the entries are
-        # listed), then the two bodies of the listed entries alone, not of every entry:
-        # the same list, 1.05-1.15x faster at N = 1e4 and 1e5 (benchmarks/README.md).
-        entries = n * near.shape[1]
-        ent = jnp.full(max_pairs, entries, i32).at[slot.reshape(-1)].set(
-            jnp.arange(entries, dtype=i32), mode="drop")
-        listed = ent < entries
-        ent = jnp.minimum(ent, entries - 1)
-        a = order[ent // near.shape[1]]
-        b = order[qc.reshape(-1)[ent]]
-        idx = jnp.where(listed, jnp.stack([jnp.minimum(a, b), jnp.maximum(a, b)]),
+        # The entries (body, run, place in the run) in blocks of ``block`` bodies, one
+        # after another (a scan): each block's listed entries get the next slots,
+        # and their numbers within the block are scattered there (int32: a block's
+        # entries, not all of them). Memory of one block, not of every entry, and
+        # 1.4-1.6x faster than all at once (benchmarks/README.md).
+        n_runs = lo.shape[1]
+        per_body = n_runs * width
+        size = min(n, block or max(1, BLOCK_ENTRIES // per_body))
+        n_blocks = -(-n // size)
+        pad = n_blocks * size - n
+
+        def padded(a):
+            return jnp.concatenate([a, jnp.zeros((pad,) + a.shape[1:], a.dtype)]).reshape(
+                (n_blocks, size) + a.shape[1:])
+
+        def one_block(carry, blk):
+            offset, ent = carry
+            lo_b, hi_b, x_b = blk
+            q = lo_b[:, :, None] + jnp.arange(width, dtype=i32)
+            d2 = jnp.sum((xs[jnp.minimum(q, n - 1)] - x_b[:, None, None, :]) ** 2, axis=-1)
+            near = ((q < hi_b[:, :, None]) & (d2 < r2)).reshape(-1)
+            rank = jnp.cumsum(near, dtype=i32)
+            slot = jnp.where(near, offset + rank - 1, max_pairs)
+            ent = ent.at[slot].set(jnp.arange(size * per_body, dtype=i32), mode="drop")
+            return (offset + rank[-1], ent), offset
+
+        (total, ent), offsets = jax.lax.scan(
+            one_block, (jnp.zeros((), i32), jnp.zeros(max_pairs, i32)),
+            (padded(lo), padded(hi), padded(xs)))
+        # Each slot's block, body, run and place: its pair.
+        s = jnp.arange(max_pairs, dtype=i32)
+        blk = jnp.searchsorted(offsets, s, side="right").astype(i32) - 1
+        body = jnp.minimum(blk * size + ent // per_body, n - 1)
+        col = ent % per_body
+        a = order[body]
+        b = order[jnp.minimum(lo[body, col // width] + col % width, n - 1)]
+        idx = jnp.where(s < total, jnp.stack([jnp.minimum(a, b), jnp.maximum(a, b)]),
                         capacity)
-        err = nl.error.update(pec.NEIGHBOR_LIST_OVERFLOW, first[-1] + per[-1] > max_pairs)
+        err = nl.error.update(pec.NEIGHBOR_LIST_OVERFLOW, total > max_pairs)
         err = err.update(pec.CELL_LIST_OVERFLOW, jnp.any(hi - lo > width))
         return dataclasses.replace(nl, idx=idx.astype(nl.idx.dtype),
                                    reference_position=position, error=err)

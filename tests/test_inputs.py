@@ -290,15 +290,3 @@ def test_a_list_without_cells_counts_every_slot(monkeypatch):
     with pytest.raises(jc.ConfigError, match=r"every slot .* 100 x 100 = 1e\+04"):
         jc.allocate(cfg, st)
 
-
-def test_rebuild_of_more_entries_than_an_int32_numbers_is_refused():
-    """A list rebuild whose runs hold more candidate entries than an int32 index
-    numbers (2^20 bodies x 13 runs x 200 slots = 2.7e9) is refused by name, before
-    anything is traced; one of 2^20 x 13 x 150 (2.0e9) is built."""
-    from jaxcoh import neighbors
-
-    box = (1.0, 1.0, 1.0)
-    neighbors.sorted_cells_rebuild(box, 0.05, 2**20, 10, 150, 2)
-    with pytest.raises(jc.ConfigError, match=r"1048576 bodies.*13 runs of up to 200 "
-                       r"bodies.*2\.73e\+09"):
-        neighbors.sorted_cells_rebuild(box, 0.05, 2**20, 10, 200, 2)

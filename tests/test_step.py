@@ -215,7 +215,8 @@ def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
     against brute force: bodies in clusters (many to a cell), stacked on one point
     (dead slots at a merge), outside the box and on its far faces, on grids of 14,
     3 and 1 cells a side: every pair (i < j) closer than the list radius once, the rest of
-    the buffer padding (``capacity``), in jit, float32 and float64; a run of cells
+    the buffer padding (``capacity``), in jit, float32 and float64, the bodies in one
+    block or in eleven (the last one short); a run of cells
     longer than its static width (8 here, where 20 slots share a point), or more
     pairs than the buffer holds, is the list's overflow (never a silently short
     list)."""
@@ -243,13 +244,15 @@ def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
     x[20:30] = rng.uniform(-0.05, 1.05, (10, dim))   # a few outside the box
     x[30:35] = 1.0                                   # on the far faces
     checked = 0
-    for radius, split, dtype in itertools.product(
+    for radius, split, dtype, block in itertools.product(
             (cut + skin, 0.3, 0.9),           # 14, 3 and 1 cells a side (28, 6, 2 split)
-            (1, 2), (np.float64, np.float32)):
+            (1, 2), (np.float64, np.float32),
+            (None, 37)):                      # one block, or 11 (the last of 30 bodies)
         want = nb.brute_force_pairs(x, radius)
         xd = jnp.asarray(x, dtype)
         width = nb.row_capacity([xd], box, radius, 1.0, 0, split)  # just fits
-        fits = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, width, split)
+        fits = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, width, split,
+                                       block)
         out = jax.jit(fits)(xd, lst.nl)
         assert not bool(out.did_buffer_overflow)
         idx = np.asarray(out.idx)
@@ -261,13 +264,15 @@ def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
         assert np.all(idx[:, len(want):] == n)
         np.testing.assert_array_equal(np.asarray(out.reference_position), xd)
         checked += 1
-    for split in (1, 2):
+    for split, block in itertools.product((1, 2), (None, 37)):
         width = nb.row_capacity([xd], box, radius, 1.0, 0, split)
-        short_row = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, 8, split)
-        short_buf = nb.sorted_cells_rebuild(box, radius, n, len(want) - 1, width, split)
+        short_row = nb.sorted_cells_rebuild(box, radius, n, len(want) + 7, 8, split,
+                                            block)
+        short_buf = nb.sorted_cells_rebuild(box, radius, n, len(want) - 1, width, split,
+                                            block)
         assert bool(jax.jit(short_row)(xd, lst.nl).did_buffer_overflow)
         assert bool(jax.jit(short_buf)(xd, lst.nl).did_buffer_overflow)
-    assert checked == 12
+    assert checked == 24
 
 
 def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above(monkeypatch):
