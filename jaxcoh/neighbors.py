@@ -4,7 +4,7 @@
 (jax-md builds the first list). ``Neighbors.update`` (called by the step) lives inside
 ``jit``; it rebuilds the list when a pair that can touch might be missing (a list of
 every pair is kept as it is). A list with cells is rebuilt by
-:func:`sorted_cells_rebuild` (the same pairs as jax-md's rebuild, 1.3-2.5x faster),
+:func:`sorted_cells_rebuild` (the same pairs as jax-md's rebuild, 2-3.3x faster),
 one without by jax-md. Overflow never passes silently: it is a status bit of the step
 (``Status.NEIGHBOR_OVERFLOW``), and the host driver reallocates and repeats the chunk.
 
@@ -402,8 +402,8 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
                          width: int, split: int = 1, block: int | None = None):
     """``rebuild(position, nl) -> nl``: jax-md's list ``nl`` rebuilt for ``position``
     with every pair (i < j) closer than ``radius`` (the list radius), the same pairs
-    as jax-md's own rebuild of that list, 1.3-2.5x faster (``benchmarks/rebuild.py``:
-    2-D 1.33x and 1.75x at N = 1e4 and 1e5, 3-D 2.28x and 2.48x).
+    as jax-md's own rebuild of that list, 2-3.3x faster (``benchmarks/rebuild.py``:
+    2-D 2.03x and 2.89x at N = 1e4 and 1e5, 3-D 3.00x and 3.33x).
 
     The bodies are sorted by cell (cells of at least ``radius / split``, the first
     axis fastest), so the bodies of ``2 split + 1`` consecutive cells along the first
@@ -457,7 +457,7 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
         # after another (a scan): each block's listed entries get the next slots,
         # and their numbers within the block are scattered there (int32: a block's
         # entries, not all of them). Memory of one block, not of every entry, and
-        # 1.4-1.6x faster than all at once (benchmarks/README.md).
+        # 1.4-2x faster than all at once (benchmarks/README.md).
         n_runs = lo.shape[1]
         per_body = n_runs * width
         size = min(n, block or max(1, BLOCK_ENTRIES // per_body))
