@@ -110,7 +110,8 @@ SCRIPT = textwrap.dedent(
                          velocity=np.asarray(s.velocity).tolist(),
                          collisions=int(tot.pair_collisions),
                          wall_collisions=int(tot.wall_collisions),
-                         frames_collisions=np.asarray(rec["collisions"]).tolist()))
+                         frames_collisions=np.asarray(rec["collisions"]).tolist(),
+                         status=int(tot.status)))
     result["loop"] = loop
 
     # 3. overflow in one member: member 1's columns close in, its pairs outgrow a
@@ -122,7 +123,8 @@ SCRIPT = textwrap.dedent(
     s1 = en.member(ostates, 1)
     s, _, tot, _ = one(base, s1, own_list(s1))
     result["overflow_ref"] = dict(position=np.asarray(s.position).tolist(),
-                                  collisions=int(tot.pair_collisions))
+                                  collisions=int(tot.pair_collisions),
+                                  status=int(tot.status))
     try:
         sharded.run(base, ostates, STEPS, nbrs=tight, max_reallocations=0)
         result["give_up"] = None
@@ -185,7 +187,8 @@ def test_ensemble_equals_loop_of_single_runs(multi):
     pos = np.asarray(sh["position"])
     assert np.abs(pos[0] - pos[1]).max() > 1e-4
     assert min(sh["collisions"]) > 0
-    # ...and each equals its own single run.
+    # ...and each equals its own single run (bare rollouts: each must end clean).
+    assert [ref["status"] for ref in loop] == [0, 0, 0]
     for i, ref in enumerate(loop):
         _assert_same({k: v[i] for k, v in sh.items() if k in ("position", "velocity")},
                      ref)
@@ -212,6 +215,8 @@ def test_overflow_in_one_member_recovered_for_the_batch(multi):
     assert ov["width"] > multi["tight_width"]
     assert ov["status"] == [0, 0, 0]
     # Member 1 collided through the overflow and equals a run with a roomy list.
+    # The reference is a bare rollout (no driver): it must not have overflowed itself.
+    assert ref["status"] == 0, jc.errors.describe_status(ref["status"])
     assert ref["collisions"] > 0 and ov["collisions"][1] == ref["collisions"]
     np.testing.assert_allclose(ov["position"][1], ref["position"], rtol=0,
                                atol=POS_ATOL)
