@@ -599,12 +599,19 @@ def seed_case(N, *, dim=3, diameter=1e-6, density=4230.0, volume_fraction=0.05,
     return pos, vel, rad, box, dt
 
 
+#: The least wall time (s) one timing of :func:`jaxcoh_time_per_step` spans.
+MIN_TIMED_S = 0.25
+
+
 def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
     """Seconds per jaxcoh step on the same particles, box and dt as ``time_per_step``.
 
     Stokes drag (the seed's f(Re) = 1), gravity, cohesion; a jitted ``lax.scan`` of k
-    steps, median of ``repeats`` calls after compilation. Returns (s/step, compile s,
-    info: steps per call, status bits, candidate and buffer sizes of the last call).
+    steps, median of ``repeats`` timings after compilation, each timing as many calls
+    as last at least :data:`MIN_TIMED_S` together (a 30-step scan of 1e3 bodies is
+    ~30 ms, where this box's noise is 2x). Returns (s/step, compile s, info: steps
+    per call, calls per timing, status bits, candidate and buffer sizes of the last
+    call).
     """
     import jaxcoh as jc
     from benchmarks import common
@@ -617,12 +624,20 @@ def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
     k = k or int(max(4, min(100, 2e5 // N)))
     run = common.rollout_runner(config, params, state, nbrs, k)
     compile_s = common.timed(run)
-    per_step = common.median_time(run, repeats, warmup=False) / k
+    calls = max(1, math.ceil(MIN_TIMED_S / common.timed(run)))
+
+    def timing():
+        for _ in range(calls):
+            out = run()
+        return out
+
+    per_step = common.median_time(timing, repeats, warmup=False) / (k * calls)
     tot = run()[2]
     # a set overflow bit means part of the work was dropped: the timing is then a
     # lower bound (simulate.run would regrow the buffers and repeat the chunk)
-    info = dict(k=k, status=int(tot.status), candidates_max=int(tot.candidates),
-                pair_capacity=config.pairs, neighbor_buffer=int(nbrs.idx.shape[1]),
+    info = dict(k=k, calls=calls, status=int(tot.status),
+                candidates_max=int(tot.candidates), pair_capacity=config.pairs,
+                neighbor_buffer=int(nbrs.idx.shape[1]),
                 pair_collisions=int(tot.pair_collisions), merges=int(tot.merges))
     return per_step, compile_s, info
 
