@@ -336,3 +336,39 @@ def test_sensitivity_recovers_a_known_slope():
     assert abs(noisy["slope"] + 2.0) < 5 * noisy["stderr"]
     with pytest.raises(ValueError, match="constant"):
         en.sensitivity(np.ones(3), np.arange(3.0))
+
+
+def test_members_with_cell_lists_equal_their_single_runs():
+    """Lists rebuilt on sorted cells (400 bodies a member, > 256 slots) under vmap,
+    where the list's conditional is a select: the movers' check
+    (neighbors.needs_rebuild) and the blocked rebuild run for every member every step.
+    Each member of a two-member ensemble ends as its own single run does (collisions,
+    wall collisions, positions to 1e-12 m in a 1 m box after 150 steps), with status
+    0, and its list was rebuilt on the way (the bodies travel ~4 list radii at 2 m/s
+    rms; over 400 steps the gas's collisions grow the rounding to 2e-8 m)."""
+    from jaxcoh import initial
+
+    n, dim = 400, 2
+    cfg = jc.Config(dim=dim, box=(1.0, 1.0), dt=1e-3, capacity=n, drag="none",
+                    cohesion="none", criterion="none", cutoff=0.05, skin=0.02)
+    p = jc.Params.tio2(dim, fluid_viscosity=0.0, gravity=(0.0, 0.0), restitution=0.9)
+    r = np.full(n, 0.004)
+    members = []
+    for seed in (1, 2):
+        rng = np.random.default_rng(seed)
+        members.append(jc.init_state(cfg, p, initial.place(r, cfg.box, rng=seed), r,
+                                     velocity=rng.normal(0.0, 2.0, (n, dim))))
+    states = en.stack(members)
+    ens = en.run(cfg, p, states, 150, chunk_steps=150, record_every=0,
+                 devices=jax.devices()[:1])
+    assert hasattr(ens.nbrs.rebuild, "sorted_cells")
+    for i, st in enumerate(members):
+        one = jc.simulate.run(cfg, p, st, 150, chunk_steps=150, record_every=0)
+        assert int(ens.totals.status[i]) == 0 and int(one.totals.status) == 0
+        assert int(one.totals.pair_collisions) > 50
+        assert int(ens.totals.pair_collisions[i]) == int(one.totals.pair_collisions)
+        assert int(ens.totals.wall_collisions[i]) == int(one.totals.wall_collisions)
+        np.testing.assert_allclose(np.asarray(ens.state.position)[i],
+                                   np.asarray(one.state.position), rtol=0, atol=1e-12)
+        ref = np.asarray(en.member(ens.nbrs, i).nl.reference_position)
+        assert not np.array_equal(ref, np.asarray(st.position))  # rebuilt
