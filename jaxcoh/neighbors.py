@@ -195,6 +195,8 @@ def needs_rebuild(position, reference, reach, radius, movers: bool = False):
     first = jnp.argmax(q)
     top2 = q[first] + jnp.max(jnp.where(jnp.arange(n) == first, 0.0, q))
     bound = (1.0 - REBUILD_MARGIN) * radius
+    if not movers:
+        return ~(top2 < bound)
     k = min(n, MOVERS)
 
     def movers_meet(_):
@@ -209,8 +211,6 @@ def needs_rebuild(position, reference, reach, radius, movers: bool = False):
                 ~jnp.eye(k, dtype=bool))
         return (jnp.sum(mover) > k) | jnp.any(meet)
 
-    if not movers:
-        return ~(top2 < bound)
     return jax.lax.cond(top2 < bound, lambda _: jnp.asarray(False), movers_meet, None)
 
 

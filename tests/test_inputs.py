@@ -289,4 +289,3 @@ def test_a_list_without_cells_counts_every_slot(monkeypatch):
     monkeypatch.setattr(neighbors, "INDEX_MAX", 100 * 100 - 1)
     with pytest.raises(jc.ConfigError, match=r"every slot .* 100 x 100 = 1e\+04"):
         jc.allocate(cfg, st)
-

@@ -85,6 +85,13 @@ def test_candidates_are_the_list_pairs_within_reach(dim, dtype, columns_from,
     np.testing.assert_array_equal(np.asarray(got.valid), np.arange(size) < m)
 
 
+def _can_touch(x, reach):
+    """The pairs (i < j) within reach_i + reach_j of each other at ``x`` (brute force)."""
+    d = np.linalg.norm(x[:, None] - x[None], axis=-1)
+    return {(i, j) for i, j in zip(*np.nonzero(np.triu(
+        d <= reach[:, None] + reach[None], k=1)), strict=True)}
+
+
 @pytest.mark.parametrize("dim", [2, 3])
 def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
     """``Neighbors.update(x, reach)`` keeps the list unless a pair within
@@ -117,9 +124,7 @@ def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
         out = update(lst, jnp.asarray(moved), jnp.asarray(reach))
         assert not bool(out.did_overflow)
         ref = np.asarray(out.nl.reference_position)
-        d = np.linalg.norm(moved[:, None] - moved[None], axis=-1)
-        can_touch = {(i, j) for i, j in zip(*np.nonzero(np.triu(
-            d <= reach[:, None] + reach[None], k=1)), strict=True)}
+        can_touch = _can_touch(moved, reach)
         if np.array_equal(ref, pos):
             kept += 1
             assert can_touch <= nb.listed_pairs(out)
@@ -147,8 +152,8 @@ def test_far_apart_movers_keep_the_list_and_meeting_movers_rebuild_it(monkeypatc
     rebuilds: 1.2 radius > radius) keep the list, and it holds every pair that can
     touch (brute force); two bodies not listed together jumping to touching
     distance of each other rebuild it (the rebuilt list is every pair within the
-    radius); with fewer
-    movers allowed than there are (MOVERS = 1) the far jumps rebuild it too."""
+    radius); with fewer movers allowed than there are (MOVERS = 1) the far jumps
+    rebuild it too."""
     n, cut, skin, dim = 400, 0.05, 0.02, 3
     box = (1.0,) * dim
     r = np.full(n, 0.004)
@@ -166,11 +171,6 @@ def test_far_apart_movers_keep_the_list_and_meeting_movers_rebuild_it(monkeypatc
         return jax.jit(lambda l, x, q: l.update(x, q))(lst, jnp.asarray(moved),
                                                        jnp.asarray(reach))
 
-    def can_touch(x):
-        d = np.linalg.norm(x[:, None] - x[None], axis=-1)
-        return {(i, j) for i, j in zip(*np.nonzero(np.triu(
-            d <= reach[:, None] + reach[None], k=1)), strict=True)}
-
     # Jumps of 0.6 radius into space free within the radius (so no other body is
     # near a mover: the list cannot be short there).
     free = pos.copy()
@@ -186,7 +186,7 @@ def test_far_apart_movers_keep_the_list_and_meeting_movers_rebuild_it(monkeypatc
         assert not np.array_equal(free[k], pos[k])
     out = update(free)
     np.testing.assert_array_equal(np.asarray(out.nl.reference_position), pos)  # kept
-    assert can_touch(free) <= nb.listed_pairs(out)
+    assert _can_touch(free, reach) <= nb.listed_pairs(out)
     # Two bodies 1.05-1.25 radius apart (not listed together) jump towards each
     # other to 0.009 apart (within their reaches): the only movers, they meet, and
     # the list is rebuilt.
@@ -199,7 +199,7 @@ def test_far_apart_movers_keep_the_list_and_meeting_movers_rebuild_it(monkeypatc
     meet[i], meet[j] = mid - 0.0045 * u, mid + 0.0045 * u
     q = np.linalg.norm(meet - pos, axis=1) + reach
     assert q[i] + q[j] > radius and np.sum(q >= radius - q.max()) == 2
-    assert (i, j) in can_touch(meet)
+    assert (i, j) in _can_touch(meet, reach)
     out = update(meet)
     np.testing.assert_array_equal(np.asarray(out.nl.reference_position), meet)
     assert nb.listed_pairs(out) == nb.brute_force_pairs(meet, radius)
