@@ -244,7 +244,7 @@ def allocate(
                         extra_capacity)
     first = nb.allocate(config, members[0], cutoff=cutoff, skin=skin,
                         capacity_multiplier=capacity_multiplier,
-                        extra_capacity=extra_capacity)
+                        extra_capacity=extra_capacity, jax_md_build=True)
     extra = 1 if extra_capacity is None else extra_capacity
     # The other members are allocated by the first list's own jax-md builder (its
     # ``update_fn`` with no previous list), so jax-md's jitted kernels compile once.
@@ -290,7 +290,8 @@ def _pad_and_stack(config, members, lists, cutoff, skin, mult, extra):
         more = (extra if extra is not None else 1) + need_cells - (
             template.nl.cell_list_capacity or 0)
         template = nb.allocate(config, members[t], cutoff=cutoff, skin=skin,
-                               capacity_multiplier=mult, extra_capacity=more)
+                               capacity_multiplier=mult, extra_capacity=more,
+                               jax_md_build=True)
         extra = more
     template = _shared_statics(config, template, mult, members[t].position.dtype)
     w = template.nl.max_occupancy

@@ -234,8 +234,15 @@ def allocate(
     skin: float | None = None,
     capacity_multiplier: float | None = None,
     extra_capacity: int | None = None,
+    jax_md_build: bool = False,
 ) -> Neighbors:
     """Host side: build a neighbour list for ``state`` (not jittable).
+
+    A list with cells (more than 256 slots, at least 3 cells a side) is built by
+    :func:`sorted_cells_allocate` (jaxcoh's rebuild on sorted cells: the same pairs
+    and buffer sizes as jax-md's build, 2-7x faster, and it builds lists that
+    jax-md's int32 candidate index cannot: the 3-D reference case at 1e6 bodies);
+    one without cells, or with ``jax_md_build``, by jax-md.
 
     Args:
       config: static settings (box, capacity, cutoff/skin defaults).
@@ -246,6 +253,9 @@ def allocate(
       extra_capacity: extra pair slots *per particle* beyond jax-md's estimate
         (jax-md's sparse formats multiply it by the number of particles); default 1,
         so a list allocated with no pairs yet is not empty.
+      jax_md_build: build the list with jax-md's allocation even where it has
+        cells (:func:`jaxcoh.ensemble.allocate` does: its members are built by the
+        first one's jax-md builder, whose kernels compile once).
     """
     if extra_capacity is None:
         extra_capacity = 1
@@ -254,6 +264,11 @@ def allocate(
     mult = capacity_multiplier or config.neighbor_capacity_multiplier
     fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
                       str(state.position.dtype))
+    if use_cells and not jax_md_build:
+        nl, rebuild = sorted_cells_allocate(config, state, cutoff, skin, mult,
+                                            extra_capacity)
+        return Neighbors(nl=nl, cutoff=cutoff, skin=skin, all_pairs=False,
+                         rebuild=rebuild)
     _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_cells,
                         all_pairs)
     with jax_md_quiet():
@@ -431,11 +446,12 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
     n_cells = int(np.prod(side))
     rows = _half_stencil(dim, split)
     r2 = float(radius) ** 2
+    i32 = jnp.int32
 
-    def rebuild(position, nl):
+    def runs(position):
+        """The bodies in cell order and each one's runs ``[lo, hi)`` of it."""
         x = jax.lax.stop_gradient(position)
         n = x.shape[0]
-        i32 = jnp.int32
         k = jnp.clip(jnp.floor(x / jnp.asarray(cell, x.dtype)), 0,
                      jnp.asarray(side - 1, x.dtype)).astype(i32)
         cell_of = jnp.sum(k * jnp.asarray(stride, i32), axis=-1)
@@ -453,14 +469,18 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
         hi = start[row0 + jnp.minimum(ks[:, :1] + split, side[0] - 1) + 1]
         lo = lo.at[:, 0].set(jnp.arange(1, n + 1, dtype=i32))  # own run: after self
         hi = jnp.where(inside, hi, lo)
-        # The entries (body, run, place in the run) in blocks of ``block`` bodies, one
-        # after another (a scan): each block's listed entries get the next slots,
-        # and their numbers within the block are scattered there (int32: a block's
-        # entries, not all of them). Memory of one block, not of every entry, and
-        # 1.4-2x faster than all at once (benchmarks/README.md).
-        n_runs = lo.shape[1]
-        per_body = n_runs * width
-        size = min(n, block or max(1, BLOCK_ENTRIES // per_body))
+        return order, xs, lo, hi
+
+    def blocks(xs, lo, hi, slots):
+        """The entries (body, run, place in the run) in blocks of ``size`` bodies,
+        one after another (a scan): each block's listed entries get the next of
+        ``slots`` slots (none: count only), and their numbers within the block are
+        scattered there (int32: a block's entries, not all of them). Memory of one
+        block, not of every entry, and 1.4-2x faster than all at once
+        (benchmarks/README.md). Returns (size, total, numbers, each block's first
+        slot, each block's listed entries)."""
+        n = xs.shape[0]
+        size = min(n, block or max(1, BLOCK_ENTRIES // (lo.shape[1] * width)))
         n_blocks = -(-n // size)
         pad = n_blocks * size - n
 
@@ -475,13 +495,21 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
             d2 = jnp.sum((xs[jnp.minimum(q, n - 1)] - x_b[:, None, None, :]) ** 2, axis=-1)
             near = ((q < hi_b[:, :, None]) & (d2 < r2)).reshape(-1)
             rank = jnp.cumsum(near, dtype=i32)
-            slot = jnp.where(near, offset + rank - 1, max_pairs)
-            ent = ent.at[slot].set(jnp.arange(size * per_body, dtype=i32), mode="drop")
-            return (offset + rank[-1], ent), offset
+            if slots:
+                slot = jnp.where(near, offset + rank - 1, slots)
+                ent = ent.at[slot].set(jnp.arange(near.size, dtype=i32), mode="drop")
+            return (offset + rank[-1], ent), (offset, rank[-1])
 
-        (total, ent), offsets = jax.lax.scan(
-            one_block, (jnp.zeros((), i32), jnp.zeros(max_pairs, i32)),
+        (total, ent), (offsets, listed) = jax.lax.scan(
+            one_block, (jnp.zeros((), i32), jnp.zeros(slots, i32)),
             (padded(lo), padded(hi), padded(xs)))
+        return size, total, ent, offsets, listed
+
+    def rebuild(position, nl):
+        n = position.shape[0]
+        order, xs, lo, hi = runs(position)
+        per_body = lo.shape[1] * width
+        size, total, ent, offsets, _ = blocks(xs, lo, hi, max_pairs)
         # Each slot's block, body, run and place: its pair.
         s = jnp.arange(max_pairs, dtype=i32)
         blk = jnp.searchsorted(offsets, s, side="right").astype(i32) - 1
@@ -496,9 +524,113 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
         return dataclasses.replace(nl, idx=idx.astype(nl.idx.dtype),
                                    reference_position=position, error=err)
 
+    @jax.jit
+    def count(position):
+        """``(listed, longest)``: each block's pairs closer than ``radius`` (their
+        sum, on the host, is the buffer a list needs: a block's count is an int32,
+        their sum may not be) and the longest run (``width`` must hold it)."""
+        order, xs, lo, hi = runs(position)
+        return blocks(xs, lo, hi, 0)[4], jnp.max(hi - lo)
+
     rebuild.sorted_cells = (box, radius, capacity, width)
     rebuild.split = split
+    rebuild.count = count
+    rebuild.jit = jax.jit(rebuild)
     return rebuild
+
+
+def jax_md_cell_capacity(config: Config, state: ParticleState, radius: float,
+                         mult: float, extra_capacity: int) -> int:
+    """The cell capacity jax-md's allocation of a list of radius ``radius`` gives its
+    cell list: the fullest cell (cells of at least ``radius``) times ``mult``, plus
+    ``extra_capacity`` (its ``count_cell_filling`` and ``_estimate_cell_capacity``,
+    in numpy: no program to compile; a body's cell from its position in the
+    positions' own precision)."""
+    x = np.asarray(state.position)
+    box = np.asarray(config.box, dtype=np.float64)
+    side = np.floor(box / radius)
+    cell = (box / side).astype(x.dtype)
+    k = np.mod((x / cell).astype(np.int64), side.astype(np.int64))
+    flat = np.ravel_multi_index(tuple(k.T), tuple(side.astype(np.int64)))
+    return int(int(np.bincount(flat).max()) * mult) + int(extra_capacity)
+
+
+@functools.lru_cache(maxsize=64)
+def _jax_md_statics(box: tuple, radius: float, mult: float, dtype: str):
+    """jax-md's cell-list function of a list of radius ``radius`` (one per setting,
+    so that lists of the same shapes share their static fields)."""
+    partition, _ = jax_md_modules()
+    return partition.cell_list(jnp.asarray(box, dtype=dtype), radius, mult)
+
+
+_UPDATE_FNS: dict = {}
+
+
+def _sorted_update_fn(rebuild, skin: float, fallback):
+    """A jax-md ``update_fn`` for a list :func:`sorted_cells_allocate` built: jax-md's
+    rule (rebuild once a body moved more than half the skin) with ``rebuild``; with
+    no previous list, ``fallback`` (jax-md's allocation)."""
+    key = (rebuild, skin)
+    if key not in _UPDATE_FNS:
+        threshold = (0.5 * skin) ** 2
+
+        def update_fn(position, neighbors, **kwargs):
+            if neighbors is None:
+                return fallback(position, **kwargs)
+            moved = jnp.sum((position - neighbors.reference_position) ** 2, axis=-1)
+            return jax.lax.cond(jnp.any(moved > threshold),
+                                lambda nl: rebuild(position, nl), lambda nl: nl,
+                                neighbors)
+
+        _UPDATE_FNS[key] = update_fn
+    return _UPDATE_FNS[key]
+
+
+def sorted_cells_allocate(config: Config, state: ParticleState, cutoff: float,
+                          skin: float, mult: float, extra_capacity: int):
+    """``(nl, rebuild)``: the first list of a list with cells (jax-md's
+    ``NeighborList``, the fields jax-md's allocation gives it) built by
+    :func:`sorted_cells_rebuild`, and that rebuild (host).
+
+    ``allocate`` calls it where jax-md's build would number more candidates than an
+    int32 index holds (:data:`INDEX_MAX`; the reference case's 3-D box of 1e6
+    bodies, 6.1e9): the sorted cells try a fraction of them (0.94e9 there), in
+    blocks, and never number them all. A counting pass (the rebuild without its
+    writes, :func:`sorted_cells_rebuild`'s ``count``) gives the pairs within the
+    list radius; the buffer holds them times ``mult`` plus ``extra_capacity`` slots
+    a body (jax-md's ``max_occupancy``; at most every pair), and the cell capacity
+    is jax-md's (:func:`jax_md_cell_capacity`). A list whose buffer would pass an
+    int32 index is a :class:`ConfigError`. The same pairs as jax-md's build; their
+    order in the buffer is the rebuild's."""
+    partition, _ = jax_md_modules()
+    radius = cutoff + skin
+    n = config.capacity
+    x = state.position
+    box = tuple(float(b) for b in config.box)
+    cell_cap = jax_md_cell_capacity(config, state, radius, mult, extra_capacity)
+    probe = cells_rebuild(config, [x], radius, 0, cell_cap, mult, extra_capacity)
+    listed, longest = probe.count(x)
+    total = int(np.sum(np.asarray(listed, dtype=np.int64)))
+    max_pairs = min(int(total * mult + n * extra_capacity), n * (n - 1) // 2)
+    if max_pairs > INDEX_MAX:
+        raise ConfigError(
+            f"the neighbour list of {n} bodies cannot be built: it holds {total:.3g} "
+            f"pairs within its radius cutoff + skin = {cutoff:.3g} + {skin:.3g} m, a "
+            f"buffer of {max_pairs:.3g} slots, more than the {INDEX_MAX} an int32 "
+            f"index holds. Shorten the radius (a smaller dt, or config.skin / "
+            f"config.cutoff), or split the bodies over several boxes (an ensemble).")
+    rebuild = cells_rebuild(config, [x], radius, max_pairs, cell_cap, mult,
+                            extra_capacity)
+    dtype = str(x.dtype)
+    fn = _neighbor_fn(box, cutoff, skin, mult, True, dtype)
+    shell = partition.NeighborList(
+        jnp.zeros((2, 0), jnp.int32), x,
+        partition.PartitionError(jnp.zeros((), jnp.uint8)), cell_cap, max_pairs,
+        partition.OrderedSparse, radius, _jax_md_statics(box, radius, mult, dtype),
+        _sorted_update_fn(rebuild, skin, fn.allocate))
+    with jax_md_quiet():
+        nl = rebuild.jit(x, shell)
+    return nl, rebuild
 
 
 #: The most entries an int32 index reaches: jax-md numbers the candidate pairs of its
@@ -521,16 +653,8 @@ def rebuild_candidates(config: Config, state: ParticleState, radius: float, mult
     n = config.capacity
     if not use_cells:
         return n * n, n
-    # jax-md's count_cell_filling, in numpy (no program to compile): cells of at least
-    # ``radius``, a body's cell from its position in the positions' own precision.
-    x = np.asarray(state.position)
-    box = np.asarray(config.box, dtype=np.float64)
-    side = np.floor(box / radius)
-    cell = (box / side).astype(x.dtype)
-    k = np.mod((x / cell).astype(np.int64), side.astype(np.int64))
-    flat = np.ravel_multi_index(tuple(k.T), tuple(side.astype(np.int64)))
-    fullest = int(np.bincount(flat).max())
-    per_body = 3**config.dim * (int(fullest * mult) + extra_capacity)
+    per_body = 3**config.dim * jax_md_cell_capacity(config, state, radius, mult,
+                                                    extra_capacity)
     return n * per_body, per_body
 
 

@@ -219,25 +219,64 @@ def test_a_list_too_large_for_int32_indices_is_a_config_error(monkeypatch):
     per-body slot) and numbers those candidates with an int32 cumulative sum: past
     2^31 - 1 (a 1e6-body 3-D box of the reference case: 7.3e9) jax-md fails with an
     OverflowError 20 s into the allocation. jaxcoh's count of them equals what jax-md
-    allocates, and a list whose count is over the limit is refused up front, with the
-    sizes."""
+    allocates, and a jax-md build whose count is over the limit is refused up front,
+    with the sizes (``jax_md_build``: ensembles build their lists so)."""
     from jaxcoh import neighbors
 
     cfg, st = _gas(400, 3, 4e-5)
-    lst = jc.allocate(cfg, st)
+    lst = jc.allocate(cfg, st, jax_md_build=True)
     assert lst.nl.cell_list_fn is not None  # a cell list, 3^3 cells a body
     entries, per_body = neighbors.rebuild_candidates(
         cfg, st, lst.cutoff + lst.skin, cfg.neighbor_capacity_multiplier, 1, True)
     assert per_body == 27 * lst.nl.cell_list_capacity and entries == 400 * per_body
     monkeypatch.setattr(neighbors, "INDEX_MAX", entries)
-    jc.allocate(cfg, st)  # at the limit: built
+    jc.allocate(cfg, st, jax_md_build=True)  # at the limit: built
     monkeypatch.setattr(neighbors, "INDEX_MAX", entries - 1)
     with pytest.raises(jc.ConfigError) as info:
-        jc.allocate(cfg, st)
+        jc.allocate(cfg, st, jax_md_build=True)
     text = str(info.value)
     assert f"400 x {per_body} = {entries:.3g} candidate pairs" in text, text
     assert f"27 cells of up to {lst.nl.cell_list_capacity} bodies" in text, text
     assert f"{entries - 1}" in text and "smaller dt" in text, text
+
+
+def test_a_list_with_cells_is_built_on_sorted_cells_past_jax_mds_limit(monkeypatch):
+    """``allocate`` builds a list with cells by ``sorted_cells_allocate`` (a counting
+    pass, then the rebuild on sorted cells), which never numbers all of jax-md's
+    candidates: with the int32 limit below jax-md's count the list is still built,
+    holds every pair within its radius once (brute force), with jax-md's buffer and
+    cell capacity, and steps as jax-md's list does (150 steps of a gas: the same
+    collisions, positions to 1e-9 of the box). A list whose buffer itself passes
+    the limit is refused, naming its pairs and buffer."""
+    from jaxcoh import neighbors
+
+    cfg, st = _gas(400, 3, 4e-5)
+    ref = jc.allocate(cfg, st, jax_md_build=True)
+    entries, _ = neighbors.rebuild_candidates(
+        cfg, st, ref.cutoff + ref.skin, cfg.neighbor_capacity_multiplier, 1, True)
+    monkeypatch.setattr(neighbors, "INDEX_MAX", entries - 1)
+    lst = jc.allocate(cfg, st)
+    want = neighbors.brute_force_pairs(st.position, lst.radius)
+    assert len(want) > 100
+    assert neighbors.listed_pairs(lst) == want == neighbors.listed_pairs(ref)
+    held = np.asarray(lst.idx)
+    assert int(np.sum(held[0] < 400)) == len(want)  # each pair once
+    assert lst.nl.max_occupancy == ref.nl.max_occupancy
+    assert lst.nl.cell_list_capacity == ref.nl.cell_list_capacity
+    assert int(lst.nl.error.code) == 0 and hasattr(lst.rebuild, "sorted_cells")
+    p = jc.Params.tio2(3)
+    runs = [jc.simulate.run(cfg, p, st, 150, nbrs=n, chunk_steps=150, record_every=0)
+            for n in (lst, ref)]
+    assert all(int(r.totals.status) == 0 for r in runs)
+    assert int(runs[0].totals.pair_collisions) == int(runs[1].totals.pair_collisions) > 0
+    np.testing.assert_allclose(np.asarray(runs[0].state.position),
+                               np.asarray(runs[1].state.position), rtol=0, atol=4e-14)
+    monkeypatch.setattr(neighbors, "INDEX_MAX", ref.nl.max_occupancy - 1)
+    with pytest.raises(jc.ConfigError) as info:
+        jc.allocate(cfg, st)
+    text = str(info.value)
+    assert f"it holds {len(want):.3g} pairs" in text, text
+    assert f"a buffer of {ref.nl.max_occupancy:.3g} slots" in text, text
 
 
 def test_an_ensemble_member_whose_list_is_too_large_is_named(monkeypatch):
