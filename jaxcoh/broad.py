@@ -93,12 +93,12 @@ def first_true(mask, size: int):
         return jax.lax.switch(prefix_index(cs[-1], sizes),
                               [functools.partial(first, k) for k in sizes + (size,)])
 
-    if n < FEW_FROM or n >= 2**24:
+    if n < FEW_FROM:
         cs = running_count(mask)
         return every_slot(cs), cs[-1]
     blocks = _blocks(mask)
     total = jnp.sum(blocks, axis=1, dtype=jnp.int32)
-    before = running_count(total) - total
+    before = running_count(total, BLOCK) - total
     count = before[-1] + total[-1]
     page = min(size, PAGE)
 
@@ -177,28 +177,37 @@ def _within(blocks):
 
 
 #: How :func:`_within` counts on XLA:CPU: ``"product"``, a product with a triangular
-#: matrix of ones (float32, exact: every sum is an integer below 2**24, the size
-#: :func:`running_count` stays under), or ``"cumsum"`` (``jnp.cumsum``, as on other
-#: backends).
+#: matrix of ones (float32, exact while every sum is an integer below :data:`EXACT`,
+#: which :func:`running_count` keeps to), or ``"cumsum"`` (``jnp.cumsum``, as on
+#: other backends).
 WITHIN_CPU = "product"
+#: float32 holds every integer up to 2**24.
+EXACT = 2**24
 
 
-def running_count(mask):
-    """``jnp.cumsum(mask, dtype=int32)`` of a 1-D mask (or of small counts).
+def running_count(mask, bound: int = 1):
+    """``jnp.cumsum(mask, dtype=int32)`` of a 1-D mask, or of counts of at most
+    ``bound`` each.
 
     Block by block (:data:`BLOCK`): the running count within each block
-    (:func:`_within`), plus the blocks' totals counted the same way, one level up.
-    XLA:CPU's own cumulative sum (a cascade of ``reduce_window``) is 2.8x slower
-    (a 32809-entry mask: 231 -> 83 us; benchmarks/README.md). Beyond 2**24 entries
-    (the float32 products would no longer be exact), ``jnp.cumsum``.
+    (:func:`_within`), plus the blocks' totals (at most ``BLOCK bound`` each)
+    counted the same way, one level up. XLA:CPU's own cumulative sum (a cascade of
+    ``reduce_window``) is 2.8x slower (a 32809-entry mask: 231 -> 83 us;
+    benchmarks/README.md). A level whose block sums could reach :data:`EXACT`
+    (the float32 products would no longer be exact) counts by ``jnp.cumsum``: the
+    fifth level up (counts of 16^5 entries of a mask each; 153 of them for a mask
+    of 1.6e8 entries). Until
+    2026-12-25 a mask of 2**24 entries or more was counted by ``jnp.cumsum`` at
+    every level: the candidate pass over the list of the 3-D reference case at
+    N = 1e6 (1.6e8 entries) took that path.
     """
     n = mask.shape[0]
-    if n <= BLOCK or n >= 2**24:
+    if n <= BLOCK or bound * BLOCK >= EXACT:
         return jnp.cumsum(mask, dtype=jnp.int32)
     blocks = _blocks(mask)
     within = _within(blocks)
     total = within[:, -1]
-    return _joined(running_count(total) - total, within, n)
+    return _joined(running_count(total, bound * BLOCK) - total, within, n)
 
 
 def search(cs, queries):

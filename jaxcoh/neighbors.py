@@ -682,28 +682,26 @@ def _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_c
         f"Shorten it (a smaller dt, or config.skin / config.cutoff), or split the "
         f"bodies over several boxes (an ensemble).")
 SMALL = 64
-#: The default skin, as a fraction of the cutoff (:func:`default_skin`): 0.5, and 1.0
-#: from :data:`LARGE` slots up.
-SKIN, SKIN_LARGE, LARGE = 0.5, 1.0, 2**17
+#: The default skin, as a fraction of the cutoff (:func:`default_skin`).
+SKIN = 0.5
 
 
 def default_skin(config: Config, cutoff: float) -> float:
-    """The skin (m) when none is given: half the cutoff, or the whole cutoff from
-    :data:`LARGE` (2^17) slots up.
+    """The skin (m) when none is given: half the cutoff, at every size.
 
     A larger skin lists more pairs (the broad phase passes over them every step) and
-    rebuilds less often. The switch was at 4096 slots until 2026-12-23, then at 2^15,
-    where a rebuild by jax-md of 1e5 bodies (~2 s in 3-D) made the whole cutoff
-    1.2x faster at N = 1e5. Since the rebuild sorts the bodies by cell
-    (:func:`sorted_cells_rebuild`, 1.75-2.5x faster at 1e5), half the cutoff is
-    faster at every size measured (benchmarks/README.md; float32, 2-core CPU,
-    medians of 3 alternated calls of 50 steps, ms a step, half / whole cutoff, with
-    the rebuild's first runs, 2.6-3.1x faster than jax-md's at 1e5):
-    ``throughput.py``'s cases at N = 1e5, 2-D 36.4 / 46.3 and 3-D 172 / 288; at
-    N = 1e4 (2026-12-23, with jax-md's rebuild) 3-D 11.6 / 16.8, 2-D 3.70 / 4.47.
-    2^17 is the first power of two above the sizes measured, not an optimum.
+    rebuilds less often. The whole cutoff was the default from 4096 slots until
+    2026-12-23, then from 2^15, then from 2^17 (the first power of two above the
+    sizes measured) until 2026-12-25. Since the rebuild sorts the bodies by cell
+    (:func:`sorted_cells_rebuild`), half the cutoff is faster at every size
+    measured (benchmarks/README.md; float32, 2-core CPU, ms a step, half / whole
+    cutoff): ``throughput.py``'s cases at N = 1e5 (medians of 3 alternated calls of
+    50 steps, with the rebuild's first runs), 2-D 36.4 / 46.3 and 3-D 172 / 288; at
+    N = 1e4 (2026-12-23, with jax-md's rebuild) 3-D 11.6 / 16.8, 2-D 3.70 / 4.47;
+    the reference case at N = 1e6 in 3-D (10 steps, one run each, 2026-12-25)
+    2660 / 4560, its list 1.6e8 / 3.7e8 slots, 7.0 / 15.2 GB of memory.
     """
-    return (SKIN_LARGE if config.capacity >= LARGE else SKIN) * cutoff
+    return SKIN * cutoff
 
 
 @functools.lru_cache(maxsize=64)

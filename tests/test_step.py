@@ -275,18 +275,15 @@ def test_sorted_cells_rebuild_lists_every_pair_within_the_radius_once(dim):
     assert checked == 24
 
 
-def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above(monkeypatch):
-    """neighbors.default_skin: half the cutoff below ``LARGE`` slots (2^17; 4096 and
-    2^15, the old switches, now get half), the whole cutoff from there on, for a
-    single list and for an ensemble's lists alike (the lists built with ``LARGE``
-    moved down to 1024 bodies: 2^17 bodies would cost the suite their placement,
-    4096 cost it 13 s of allocations); a skin the config names is kept."""
+def test_default_skin_is_half_the_cutoff_at_every_size():
+    """neighbors.default_skin: half the cutoff at every size (4096, 2^15 and 2^17,
+    the old switches to the whole cutoff, and 1e6 bodies), for a single list and for
+    an ensemble's lists alike; a skin the config names is kept."""
     from jaxcoh import ensemble
 
-    assert nb.LARGE == 2**17
-    for n, want in ((2**15, 0.5), (nb.LARGE - 1, 0.5), (nb.LARGE, 1.0)):
+    for n in (2**12, 2**15, 2**17, 10**6):
         cfg = jc.Config(dim=3, box=(1.0,) * 3, dt=1e-4, capacity=n)
-        assert nb.default_skin(cfg, 2e-6) == pytest.approx(want * 2e-6)
+        assert nb.default_skin(cfg, 2e-6) == pytest.approx(0.5 * 2e-6)
     n = 1024
     box = (0.01, 0.01)  # the area fraction of 4096 of them in 0.02 m
     r = np.full(n, 2e-5)
@@ -294,14 +291,12 @@ def test_default_skin_is_half_the_cutoff_below_large_and_the_cutoff_above(monkey
     p = jc.Params.tio2(2)
     st = jc.init_state(cfg, p, initial.place(r, box, rng=1), r)
     batch = jax.tree.map(lambda a: jnp.stack([a, a]), st)
-    for large, want in ((nb.LARGE, 0.5), (n, 1.0)):
-        monkeypatch.setattr(nb, "LARGE", large)
-        lst = jc.allocate(cfg, st)
-        assert not lst.all_pairs and lst.skin == pytest.approx(want * lst.cutoff)
-        lists = ensemble.allocate(cfg, batch)
-        assert lists.skin == pytest.approx(want * lists.cutoff)
-        named = jc.allocate(cfg.replace(skin=0.3 * lst.cutoff), st, cutoff=lst.cutoff)
-        assert named.skin == pytest.approx(0.3 * lst.cutoff)
+    lst = jc.allocate(cfg, st)
+    assert not lst.all_pairs and lst.skin == pytest.approx(0.5 * lst.cutoff)
+    lists = ensemble.allocate(cfg, batch)
+    assert lists.skin == pytest.approx(0.5 * lists.cutoff)
+    named = jc.allocate(cfg.replace(skin=0.3 * lst.cutoff), st, cutoff=lst.cutoff)
+    assert named.skin == pytest.approx(0.3 * lst.cutoff)
 
 
 def test_all_pairs_list_holds_every_pair_wherever_the_bodies_go():
@@ -360,6 +355,38 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
             k = min(size, want.size)
             np.testing.assert_array_equal(got[:k], want[:k])
             assert np.all(got[k:] == 0)
+
+
+def test_running_count_is_exact_past_float32s_integers(monkeypatch):
+    """broad.running_count counts blocks of 16 by float32 products, each block's sum
+    below 2**24, and adds the blocks before it as int32: a mask of 2**25 + 4097
+    entries, 1 % of them False (its running count passes 2**24 at odd values;
+    until 2026-12-25 masks from 2**24 entries were counted by jnp.cumsum alone),
+    equals NumPy's cumsum, and so does first_true's compaction of it (the
+    candidate pass of a list of 1.6e8 entries takes this path). A block's sum
+    reaches 2**24 only past 2**28 entries, too many for the suite: with the limit
+    cut to 2**9, so that the third level up counts by jnp.cumsum, masks and
+    counts of at most 16 still equal NumPy's."""
+    from jaxcoh import broad
+
+    rng = np.random.default_rng(5)
+    mask = rng.random(2**25 + 4097) > 0.01
+    got = np.asarray(jax.jit(broad.running_count)(jnp.asarray(mask)))
+    want = np.cumsum(mask)
+    assert want[-1] > 2**24 + 1
+    np.testing.assert_array_equal(got, want)
+    sel, count = jax.jit(broad.first_true, static_argnums=1)(jnp.asarray(mask), 3000)
+    assert int(count) == want[-1]
+    np.testing.assert_array_equal(np.asarray(sel), np.flatnonzero(mask)[:3000])
+    del got, want, mask
+    monkeypatch.setattr(broad, "EXACT", 2**9)
+    small = rng.random(70_001) < 0.3
+    np.testing.assert_array_equal(np.asarray(broad.running_count(jnp.asarray(small))),
+                                  np.cumsum(small))
+    counts = rng.integers(0, 17, size=9_999)
+    np.testing.assert_array_equal(
+        np.asarray(broad.running_count(jnp.asarray(counts, jnp.int32), 16)),
+        np.cumsum(counts))
 
 
 @pytest.mark.parametrize("count", [5, 64, 65, 150, 151, 240])
