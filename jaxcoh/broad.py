@@ -102,26 +102,40 @@ def first_true(mask, size: int):
     count = before[-1] + total[-1]
     page = min(size, PAGE)
 
-    def few(_):
-        q = jnp.arange(1, page + 1, dtype=jnp.int32)
+    def by_blocks(k, _=None):
+        # The first k slots: each one's block by a search among the blocks' running
+        # count, then its place within the block (16 entries).
+        q = jnp.arange(1, k + 1, dtype=jnp.int32)
         r = jnp.minimum(search(before + total, q), blocks.shape[0] - 1)
         within = jnp.cumsum(blocks[r], axis=1, dtype=jnp.int32)
         col = jnp.sum(within < (q - before[r])[:, None], axis=1, dtype=jnp.int32)
         sel = jnp.where(q <= count, r * BLOCK + col, 0)
-        return jnp.concatenate([sel, jnp.zeros((size - page,), jnp.int32)])
+        return sel if k == size else jnp.pad(sel, (0, size - k))
+
+    if n >= SPARSE * size:
+        # Few slots for the mask (the candidate pass: 2 N slots for a list of ~130
+        # entries a body): every slot by the blocks, never the running count of
+        # every entry (an int32 array as long as the mask, written and searched).
+        sizes = tuple(sorted({page, *prefixes(size)} - {size}))
+        return jax.lax.switch(prefix_index(count, sizes),
+                              [functools.partial(by_blocks, k) for k in sizes + (size,)],
+                              None), count
 
     def many(_):
         return every_slot(_joined(before, _within(blocks), n))
 
-    return jax.lax.cond(count <= page, few, many, None), count
+    return jax.lax.cond(count <= page, functools.partial(by_blocks, page), many,
+                        None), count
 
 
 #: Entries of a block of :func:`first_true` and :func:`running_count`.
 BLOCK = 16
 #: :func:`first_true` searches the blocks first from masks of this many entries.
 FEW_FROM = 4096
-#: ... and fills this many slots that way while the mask holds at most as many.
+#: ... and fills this many slots that way while the mask holds at most as many,
+#: or every slot when the mask has at least SPARSE entries a slot.
 PAGE = 64
+SPARSE = 16
 
 #: Sets of at least this many slots are worked on in their first sixteenth or
 #: first half while their count fits in it (:func:`prefixes`).
@@ -283,32 +297,40 @@ def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
     the list (index = capacity) never qualify.
     """
     n = x.shape[0]
-    # One row per slot, gathered twice per entry: position, radius, and the travel
-    # (-inf for a dead slot and for the padding row n, so that neither qualifies).
-    # Two row gathers instead of ten scalar ones: the settled demo's pass over its
-    # 32808-entry list 158-177 -> 85-143 us (benchmarks/README.md).
+    # The test as gap <= travel_a + travel_b + TOUCH_SLACK r_a, rearranged:
+    # |x_b - x_a| <= reach_a + reach_b, with reach_a = (1 + TOUCH_SLACK) r_a +
+    # travel_a for the pair's first body and r_b + travel_b for its second; -inf for
+    # a dead slot and for the padding row n, so that neither qualifies. One table of
+    # rows (x, first reach, second reach), gathered twice per entry.
+    t = jnp.where(alive, travel, -jnp.inf)
     table = jax.lax.stop_gradient(jnp.concatenate(
-        [x, radius[:, None], jnp.where(alive, travel, -jnp.inf)[:, None]], axis=1))
+        [x, ((1.0 + TOUCH_SLACK) * radius + t)[:, None], (radius + t)[:, None]], axis=1))
     table = jnp.concatenate([table, jnp.zeros((1,) + table.shape[1:], table.dtype)
-                             .at[0, -1].set(-jnp.inf)])
-    pad = jnp.full((1,), n, jnp.int32)  # never empty
-    ii = jnp.concatenate([jnp.minimum(idx[0], n).astype(jnp.int32), pad])
-    jj = jnp.concatenate([jnp.minimum(idx[1], n).astype(jnp.int32), pad])
+                             .at[0, -2:].set(-jnp.inf)])
+    # The list's padding entries hold n already (jax-md's and the rebuild's); the
+    # minimum keeps any larger index on the padding row. No entry is appended: a
+    # copy of the whole list every step (1e5 bodies: 13 of 227 ms a step, XLA:CPU
+    # thunk trace); an empty list (a list of every pair of one body) gets one.
+    if idx.shape[-1] == 0:
+        idx = jnp.full((2, 1), n, jnp.int32)
+    ii = jnp.minimum(idx[0], n).astype(jnp.int32)
+    jj = jnp.minimum(idx[1], n).astype(jnp.int32)
     if ii.shape[0] < COLUMNS_FROM:
         a, b = table[ii], table[jj]
-        gap = contact.safe_norm(b[:, :-2] - a[:, :-2]) - a[:, -2] - b[:, -2]
-        near = gap <= a[:, -1] + b[:, -1] + TOUCH_SLACK * a[:, -2]
+        near = contact.safe_norm(b[:, :-2] - a[:, :-2]) <= a[:, -2] + b[:, -1]
     else:
         # A long list: one gather per column, the squared distance summed component
-        # by component (the order of ``jnp.sum``'s). XLA:CPU wrote the two gathered
-        # rows out, four fusions reading them: ~44 ms of a 55-60 ms jitted step of
-        # the 3-D reference case at N = 1e4 (1.3e6 entries; perfetto trace of the
-        # XLA:CPU thunks); the column gathers and the test take ~21 ms.
-        cols = [table[:, k] for k in range(table.shape[1])]
-        a, b = [c[ii] for c in cols], [c[jj] for c in cols]
-        d2 = functools.reduce(jnp.add, [(b[k] - a[k]) ** 2 for k in range(x.shape[-1])])
-        gap = jnp.sqrt(d2) - a[-2] - b[-2]
-        near = gap <= a[-1] + b[-1] + TOUCH_SLACK * a[-2]
+        # by component (the order of ``jnp.sum``'s); each end gathers the position
+        # and its own reach (8 columns an entry, was 10 with radius and travel
+        # apart). XLA:CPU wrote two gathered rows out, four fusions reading them:
+        # ~44 ms of a 55-60 ms jitted step of the 3-D reference case at N = 1e4
+        # (1.3e6 entries; perfetto trace of the XLA:CPU thunks); the column gathers
+        # and the test take ~21 ms.
+        d = x.shape[-1]
+        a = [table[:, k][ii] for k in range(d + 1)]
+        b = [table[:, k][jj] for k in list(range(d)) + [d + 1]]
+        d2 = functools.reduce(jnp.add, [(b[k] - a[k]) ** 2 for k in range(d)])
+        near = jnp.sqrt(d2) <= a[-1] + b[-1]
     out = compact(near, ii, jj, size)
     # Slots past the count hold the list's first entry, (0, 0) if it is padding.
     return dataclasses.replace(out, i=jnp.where(out.i < n, out.i, 0),

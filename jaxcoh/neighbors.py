@@ -1,11 +1,12 @@
 """Neighbour lists: the only module that touches jax-md.
 
 ``allocate`` lives on the host (outside ``jit``): it sizes the cutoff and buffers
-(jax-md builds the first list). ``Neighbors.update`` (called by the step) lives inside
+and builds the first list. ``Neighbors.update`` (called by the step) lives inside
 ``jit``; it rebuilds the list when a pair that can touch might be missing (a list of
-every pair is kept as it is). A list with cells is rebuilt by
-:func:`sorted_cells_rebuild` (the same pairs as jax-md's rebuild, 2-3.3x faster),
-one without by jax-md. Overflow never passes silently: it is a status bit of the step
+every pair is kept as it is). A list with cells is built
+(:func:`sorted_cells_allocate`) and rebuilt by :func:`sorted_cells_rebuild` (the same
+pairs as jax-md's rebuild, 2-3.3x faster), one without (and an ensemble's) by jax-md.
+Overflow never passes silently: it is a status bit of the step
 (``Status.NEIGHBOR_OVERFLOW``), and the host driver reallocates and repeats the chunk.
 
 The list is jax-md's ``OrderedSparse`` format (each pair once, ``idx`` of shape
@@ -29,6 +30,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcoh import broad
 from jaxcoh.config import Config
 from jaxcoh.errors import ConfigError
 from jaxcoh.state import ParticleState
@@ -598,8 +600,9 @@ def sorted_cells_allocate(config: Config, state: ParticleState, cutoff: float,
     blocks, and never number them all. A counting pass (the rebuild without its
     writes, :func:`sorted_cells_rebuild`'s ``count``) gives the pairs within the
     list radius; the buffer holds them times ``mult`` plus ``extra_capacity`` slots
-    a body (jax-md's ``max_occupancy``; at most every pair), and the cell capacity
-    is jax-md's (:func:`jax_md_cell_capacity`). A list whose buffer would pass an
+    a body (jax-md's ``max_occupancy``, rounded up to whole blocks of
+    ``broad.BLOCK`` entries; at most every pair), and the cell capacity is jax-md's
+    (:func:`jax_md_cell_capacity`). A list whose buffer would pass an
     int32 index is a :class:`ConfigError`. The same pairs as jax-md's build; their
     order in the buffer is the rebuild's."""
     partition, _ = jax_md_modules()
@@ -611,7 +614,11 @@ def sorted_cells_allocate(config: Config, state: ParticleState, cutoff: float,
     probe = cells_rebuild(config, [x], radius, 0, cell_cap, mult, extra_capacity)
     listed, longest = probe.count(x)
     total = int(np.sum(np.asarray(listed, dtype=np.int64)))
-    max_pairs = min(int(total * mult + n * extra_capacity), n * (n - 1) // 2)
+    # jax-md's buffer, rounded up to whole blocks of the candidate pass's
+    # compaction (broad.BLOCK entries; no padded copy of its mask every step).
+    block = broad.BLOCK
+    max_pairs = min(-(-int(total * mult + n * extra_capacity) // block) * block,
+                    n * (n - 1) // 2)
     if max_pairs > INDEX_MAX:
         raise ConfigError(
             f"the neighbour list of {n} bodies cannot be built: it holds {total:.3g} "

@@ -244,11 +244,12 @@ def test_a_list_with_cells_is_built_on_sorted_cells_past_jax_mds_limit(monkeypat
     """``allocate`` builds a list with cells by ``sorted_cells_allocate`` (a counting
     pass, then the rebuild on sorted cells), which never numbers all of jax-md's
     candidates: with the int32 limit below jax-md's count the list is still built,
-    holds every pair within its radius once (brute force), with jax-md's buffer and
-    cell capacity, and steps as jax-md's list does (150 steps of a gas: the same
+    holds every pair within its radius once (brute force), with jax-md's buffer
+    (rounded up to whole blocks of broad.BLOCK entries) and cell capacity, and steps
+    as jax-md's list does (150 steps of a gas: the same
     collisions, positions to 1e-9 of the box). A list whose buffer itself passes
     the limit is refused, naming its pairs and buffer."""
-    from jaxcoh import neighbors
+    from jaxcoh import broad, neighbors
 
     cfg, st = _gas(400, 3, 4e-5)
     ref = jc.allocate(cfg, st, jax_md_build=True)
@@ -261,7 +262,8 @@ def test_a_list_with_cells_is_built_on_sorted_cells_past_jax_mds_limit(monkeypat
     assert neighbors.listed_pairs(lst) == want == neighbors.listed_pairs(ref)
     held = np.asarray(lst.idx)
     assert int(np.sum(held[0] < 400)) == len(want)  # each pair once
-    assert lst.nl.max_occupancy == ref.nl.max_occupancy
+    block = broad.BLOCK
+    assert lst.nl.max_occupancy == -(-ref.nl.max_occupancy // block) * block
     assert lst.nl.cell_list_capacity == ref.nl.cell_list_capacity
     assert int(lst.nl.error.code) == 0 and hasattr(lst.rebuild, "sorted_cells")
     p = jc.Params.tio2(3)
@@ -271,12 +273,12 @@ def test_a_list_with_cells_is_built_on_sorted_cells_past_jax_mds_limit(monkeypat
     assert int(runs[0].totals.pair_collisions) == int(runs[1].totals.pair_collisions) > 0
     np.testing.assert_allclose(np.asarray(runs[0].state.position),
                                np.asarray(runs[1].state.position), rtol=0, atol=4e-14)
-    monkeypatch.setattr(neighbors, "INDEX_MAX", ref.nl.max_occupancy - 1)
+    monkeypatch.setattr(neighbors, "INDEX_MAX", lst.nl.max_occupancy - 1)
     with pytest.raises(jc.ConfigError) as info:
         jc.allocate(cfg, st)
     text = str(info.value)
     assert f"it holds {len(want):.3g} pairs" in text, text
-    assert f"a buffer of {ref.nl.max_occupancy:.3g} slots" in text, text
+    assert f"a buffer of {lst.nl.max_occupancy:.3g} slots" in text, text
 
 
 def test_an_ensemble_member_whose_list_is_too_large_is_named(monkeypatch):

@@ -329,7 +329,8 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
     entries in order, padded with 0, and the full count (above ``size`` when the
     buffer is short), for sparse, dense, empty and all-True masks, short ones and
     ones long enough for the search among blocks (FEW_FROM), with a few True
-    entries (at most PAGE: one page) or more; for a buffer of PREFIX_FROM slots or
+    entries (at most PAGE: one page) or more, and masks of SPARSE entries a slot or
+    more (every slot found by the blocks); for a buffer of PREFIX_FROM slots or
     more (2400), with a count within its first sixteenth or half (only those slots
     are searched for) or beyond; with the CPU's search and running count and with the other
     backends' (run here on the CPU). broad.running_count equals NumPy's cumsum."""
@@ -341,9 +342,12 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
     f = jax.jit(broad.first_true, static_argnums=1)
     cum = jax.jit(broad.running_count)
     big = broad.FEW_FROM + 37
+    sparse = broad.SPARSE * 2400 + 101  # SPARSE entries a slot for every size
     for m, p_true in ((1, 1.0), (7, 0.0), (500, 0.02), (500, 0.5), (4000, 0.999),
                       (big, 0.0), (big, 3 / big), (big, broad.PAGE / big),
-                      (big, 0.02), (big, 0.05), (big, 0.2), (big, 1.0)):
+                      (big, 0.02), (big, 0.05), (big, 0.2), (big, 1.0),
+                      (sparse, 100 / sparse), (sparse, 1000 / sparse),
+                      (sparse, 0.05), (sparse, 0.2)):
         mask = rng.random(m) < p_true
         np.testing.assert_array_equal(np.asarray(cum(jnp.asarray(mask))),
                                       np.cumsum(mask))
