@@ -245,10 +245,12 @@ def test_a_list_with_cells_is_built_on_sorted_cells_past_jax_mds_limit(monkeypat
     pass, then the rebuild on sorted cells), which never numbers all of jax-md's
     candidates: with the int32 limit below jax-md's count the list is still built,
     holds every pair within its radius once (brute force), with jax-md's buffer
-    (rounded up to whole blocks of broad.BLOCK entries) and cell capacity, and steps
-    as jax-md's list does (150 steps of a gas: the same
-    collisions, positions to 1e-9 of the box). A list whose buffer itself passes
-    the limit is refused, naming its pairs and buffer."""
+    (rounded up to whole blocks of broad.BLOCK entries) and cell capacity. (Runs on
+    such lists equal runs on jax-md's: test_ensemble's
+    test_members_with_cell_lists_equal_their_single_runs steps single runs, whose
+    lists are built on sorted cells, against ensemble members, built by jax-md.) A
+    list whose buffer itself passes the limit is refused, naming its pairs and
+    buffer."""
     from jaxcoh import broad, neighbors
 
     cfg, st = _gas(400, 3, 4e-5)
@@ -266,13 +268,6 @@ def test_a_list_with_cells_is_built_on_sorted_cells_past_jax_mds_limit(monkeypat
     assert lst.nl.max_occupancy == -(-ref.nl.max_occupancy // block) * block
     assert lst.nl.cell_list_capacity == ref.nl.cell_list_capacity
     assert int(lst.nl.error.code) == 0 and hasattr(lst.rebuild, "sorted_cells")
-    p = jc.Params.tio2(3)
-    runs = [jc.simulate.run(cfg, p, st, 150, nbrs=n, chunk_steps=150, record_every=0)
-            for n in (lst, ref)]
-    assert all(int(r.totals.status) == 0 for r in runs)
-    assert int(runs[0].totals.pair_collisions) == int(runs[1].totals.pair_collisions) > 0
-    np.testing.assert_allclose(np.asarray(runs[0].state.position),
-                               np.asarray(runs[1].state.position), rtol=0, atol=4e-14)
     monkeypatch.setattr(neighbors, "INDEX_MAX", lst.nl.max_occupancy - 1)
     with pytest.raises(jc.ConfigError) as info:
         jc.allocate(cfg, st)

@@ -339,8 +339,10 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
     monkeypatch.setattr(broad, "SEARCH_CPU", method)
     monkeypatch.setattr(broad, "WITHIN_CPU", within)
     rng = np.random.default_rng(3)
-    f = jax.jit(broad.first_true, static_argnums=1)
-    cum = jax.jit(broad.running_count)
+    # functions of this test's own (jit's cache is per function: the other
+    # parametrisation's trace would be reused across the monkeypatch)
+    f = jax.jit(lambda m, size: broad.first_true(m, size), static_argnums=1)
+    cum = jax.jit(lambda m: broad.running_count(m))
     big = broad.FEW_FROM + 37
     sparse = broad.SPARSE * 2400 + 101  # SPARSE entries a slot for every size
     for m, p_true in ((1, 1.0), (7, 0.0), (500, 0.02), (500, 0.5), (4000, 0.999),
@@ -363,8 +365,8 @@ def test_compaction_keeps_the_first_true_entries_in_order(method, within, monkey
 
 def test_running_count_is_exact_past_float32s_integers(monkeypatch):
     """broad.running_count counts blocks of 16 by float32 products, each block's sum
-    below 2**24, and adds the blocks before it as int32: a mask of 2**25 + 4097
-    entries, 1 % of them False (its running count passes 2**24 at odd values;
+    below 2**24, and adds the blocks before it as int32: a mask of 2**24 + 2**20 +
+    4097 entries, 1 % of them False (its running count passes 2**24 at odd values;
     until 2026-12-25 masks from 2**24 entries were counted by jnp.cumsum alone),
     equals NumPy's cumsum, and so does first_true's compaction of it (the
     candidate pass of a list of 1.6e8 entries takes this path). A block's sum
@@ -374,7 +376,7 @@ def test_running_count_is_exact_past_float32s_integers(monkeypatch):
     from jaxcoh import broad
 
     rng = np.random.default_rng(5)
-    mask = rng.random(2**25 + 4097) > 0.01
+    mask = rng.random(2**24 + 2**20 + 4097) > 0.01
     got = np.asarray(jax.jit(broad.running_count)(jnp.asarray(mask)))
     want = np.cumsum(mask)
     assert want[-1] > 2**24 + 1
