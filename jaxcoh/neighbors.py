@@ -242,7 +242,7 @@ def allocate(
 
     A list with cells (more than 256 slots, at least 3 cells a side) is built by
     :func:`sorted_cells_allocate` (jaxcoh's rebuild on sorted cells: the same pairs
-    and buffer sizes as jax-md's build, 2-7x faster, and it builds lists that
+    and buffer sizes as jax-md's build, 1.8-5.6x faster, and it builds lists that
     jax-md's int32 candidate index cannot: the 3-D reference case at 1e6 bodies);
     one without cells, or with ``jax_md_build``, by jax-md.
 
@@ -594,7 +594,9 @@ def sorted_cells_allocate(config: Config, state: ParticleState, cutoff: float,
     ``NeighborList``, the fields jax-md's allocation gives it) built by
     :func:`sorted_cells_rebuild`, and that rebuild (host).
 
-    ``allocate`` calls it where jax-md's build would number more candidates than an
+    ``allocate`` calls it for every list with cells (unless ``jax_md_build``): it
+    is 1.8-5.6x faster than jax-md's build (1e4-1e5 bodies, benchmarks/README.md),
+    and it builds lists whose jax-md build would number more candidates than an
     int32 index holds (:data:`INDEX_MAX`; the reference case's 3-D box of 1e6
     bodies, 6.1e9): the sorted cells try a fraction of them (0.94e9 there), in
     blocks, and never number them all. A counting pass (the rebuild without its
