@@ -264,13 +264,13 @@ def allocate(
     box = np.asarray(config.box, dtype=np.float64)
     cutoff, skin, all_pairs, use_cells = _layout(config, state, cutoff, skin)
     mult = capacity_multiplier or config.neighbor_capacity_multiplier
-    fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
-                      str(state.position.dtype))
     if use_cells and not jax_md_build:
         nl, rebuild = sorted_cells_allocate(config, state, cutoff, skin, mult,
                                             extra_capacity)
         return Neighbors(nl=nl, cutoff=cutoff, skin=skin, all_pairs=False,
                          rebuild=rebuild)
+    fn = _neighbor_fn(tuple(box.tolist()), cutoff, skin, mult, use_cells,
+                      str(state.position.dtype))
     _check_rebuild_size(config, state, cutoff, skin, mult, extra_capacity, use_cells,
                         all_pairs)
     with jax_md_quiet():
@@ -528,11 +528,10 @@ def sorted_cells_rebuild(box: tuple, radius: float, capacity: int, max_pairs: in
 
     @jax.jit
     def count(position):
-        """``(listed, longest)``: each block's pairs closer than ``radius`` (their
-        sum, on the host, is the buffer a list needs: a block's count is an int32,
-        their sum may not be) and the longest run (``width`` must hold it)."""
+        """Each block's pairs closer than ``radius``: their sum, on the host, is the
+        buffer a list needs (a block's count is an int32, their sum may not be)."""
         order, xs, lo, hi = runs(position)
-        return blocks(xs, lo, hi, 0)[4], jnp.max(hi - lo)
+        return blocks(xs, lo, hi, 0)[4]
 
     rebuild.sorted_cells = (box, radius, capacity, width)
     rebuild.split = split
@@ -565,27 +564,22 @@ def _jax_md_statics(box: tuple, radius: float, mult: float, dtype: str):
     return partition.cell_list(jnp.asarray(box, dtype=dtype), radius, mult)
 
 
-_UPDATE_FNS: dict = {}
-
-
+@functools.lru_cache(maxsize=64)
 def _sorted_update_fn(rebuild, skin: float, fallback):
     """A jax-md ``update_fn`` for a list :func:`sorted_cells_allocate` built: jax-md's
     rule (rebuild once a body moved more than half the skin) with ``rebuild``; with
-    no previous list, ``fallback`` (jax-md's allocation)."""
-    key = (rebuild, skin)
-    if key not in _UPDATE_FNS:
-        threshold = (0.5 * skin) ** 2
+    no previous list, ``fallback`` (jax-md's allocation). One per setting, so that
+    lists of the same shapes share their static fields."""
+    threshold = (0.5 * skin) ** 2
 
-        def update_fn(position, neighbors, **kwargs):
-            if neighbors is None:
-                return fallback(position, **kwargs)
-            moved = jnp.sum((position - neighbors.reference_position) ** 2, axis=-1)
-            return jax.lax.cond(jnp.any(moved > threshold),
-                                lambda nl: rebuild(position, nl), lambda nl: nl,
-                                neighbors)
+    def update_fn(position, neighbors, **kwargs):
+        if neighbors is None:
+            return fallback(position, **kwargs)
+        moved = jnp.sum((position - neighbors.reference_position) ** 2, axis=-1)
+        return jax.lax.cond(jnp.any(moved > threshold),
+                            lambda nl: rebuild(position, nl), lambda nl: nl, neighbors)
 
-        _UPDATE_FNS[key] = update_fn
-    return _UPDATE_FNS[key]
+    return update_fn
 
 
 def sorted_cells_allocate(config: Config, state: ParticleState, cutoff: float,
@@ -614,8 +608,7 @@ def sorted_cells_allocate(config: Config, state: ParticleState, cutoff: float,
     box = tuple(float(b) for b in config.box)
     cell_cap = jax_md_cell_capacity(config, state, radius, mult, extra_capacity)
     probe = cells_rebuild(config, [x], radius, 0, cell_cap, mult, extra_capacity)
-    listed, longest = probe.count(x)
-    total = int(np.sum(np.asarray(listed, dtype=np.int64)))
+    total = int(np.sum(np.asarray(probe.count(x), dtype=np.int64)))
     # jax-md's buffer, rounded up to whole blocks of the candidate pass's
     # compaction (broad.BLOCK entries; no padded copy of its mask every step).
     block = broad.BLOCK
@@ -628,8 +621,10 @@ def sorted_cells_allocate(config: Config, state: ParticleState, cutoff: float,
             f"buffer of {max_pairs:.3g} slots, more than the {INDEX_MAX} an int32 "
             f"index holds. Shorten the radius (a smaller dt, or config.skin / "
             f"config.cutoff), or split the bodies over several boxes (an ensemble).")
-    rebuild = cells_rebuild(config, [x], radius, max_pairs, cell_cap, mult,
-                            extra_capacity)
+    # The probe's layout (cells and run width) with the buffer: no second pass over
+    # the positions for the width.
+    rebuild = sorted_cells_rebuild(box, radius, n, max_pairs, probe.sorted_cells[3],
+                                   probe.split)
     dtype = str(x.dtype)
     fn = _neighbor_fn(box, cutoff, skin, mult, True, dtype)
     shell = partition.NeighborList(
