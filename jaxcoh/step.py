@@ -166,65 +166,76 @@ def make_step(config: Config):
     sweeps = config.projection_iterations
 
     def step(params: Params, state: ParticleState, nbrs: Neighbors):
-        b, key, bridge_key = _start(config, path, params, state)
-        bx = box.astype(b.x.dtype)
+        with jax.named_scope("start"):
+            b, key, bridge_key = _start(config, path, params, state)
+            bx = box.astype(b.x.dtype)
 
         # Broad phase: candidate pairs that can touch within the step (one pass),
         # from a list rebuilt only when it may miss one of them.
-        travel = broad.reach(path, b, dt)
-        nbrs = nbrs.update(state.position, broad.list_reach(b.radius, b.alive, travel))
-        cand = broad.candidates(nbrs.idx, b.x, b.radius, b.alive, travel, config.pairs)
-        ub = (None if bridge_key is None else
-              jax.random.uniform(bridge_key, (config.pairs,), b.x.dtype))
+        with jax.named_scope("list"):
+            travel = broad.reach(path, b, dt)
+            nbrs = nbrs.update(state.position, broad.list_reach(b.radius, b.alive, travel))
+        with jax.named_scope("candidates"):
+            cand = broad.candidates(nbrs.idx, b.x, b.radius, b.alive, travel, config.pairs)
+            ub = (None if bridge_key is None else
+                  jax.random.uniform(bridge_key, (config.pairs,), b.x.dtype))
 
         # Resting contacts at the step start (touching pairs only).
-        start_set = broad.touching(
-            cand, b.x, b.radius, b.alive,
-            lambda c: 2.0 * jnp.maximum(tol, 1e-9) * (b.radius[c.i] + b.radius[c.j]),
-            config.contacts)
-        a_scale = b.v_rest / (config.rest_factor * dt) if config.rest_factor else \
-            jnp.zeros_like(b.v_rest)
+        with jax.named_scope("support"):
+            start_set = broad.touching(
+                cand, b.x, b.radius, b.alive,
+                lambda c: 2.0 * jnp.maximum(tol, 1e-9) * (b.radius[c.i] + b.radius[c.j]),
+                config.contacts)
+            a_scale = b.v_rest / (config.rest_factor * dt) if config.rest_factor else \
+                jnp.zeros_like(b.v_rest)
 
-        def support(sets, _, b, bx, a_scale):
-            acc_s, j_wall_s, j_pair_s = resting.support(b, sets[0], tol, bx, dt, sweeps,
-                                                        a_scale)
-            return (acc_s, j_wall_s), [j_pair_s]
+            def support(sets, _, b, bx, a_scale):
+                acc_s, j_wall_s, j_pair_s = resting.support(b, sets[0], tol, bx, dt,
+                                                            sweeps, a_scale)
+                return (acc_s, j_wall_s), [j_pair_s]
 
-        (acc_s, j_wall_s), (j_pair_s,) = resting.on_used(support, [start_set], [], b, bx,
-                                                         a_scale)
-        b = b.replace(acc=acc_s)
+            (acc_s, j_wall_s), (j_pair_s,) = resting.on_used(support, [start_set], [], b,
+                                                             bx, a_scale)
+            b = b.replace(acc=acc_s)
 
         # Collision rounds (only contacts that touch at the step start can rest).
-        near = resting.persisting(b.x, b.v, b.radius, b.alive, a_scale, cand, bx)
-        tally = events.Tally.zeros(config.capacity, config.dim, b.x.dtype)
-        b, tally = events.rounds(config, law, wall_law, params, path, b, cand, ub,
-                                 state.time, near, tally)
+        with jax.named_scope("rounds"):
+            near = resting.persisting(b.x, b.v, b.radius, b.alive, a_scale, cand, bx)
+            tally = events.Tally.zeros(config.capacity, config.dim, b.x.dtype)
+            b, tally = events.rounds(config, law, wall_law, params, path, b, cand, ub,
+                                     state.time, near, tally)
 
         # Flight to the step end; projection, resting contacts and friction there.
-        xf, vf = path.finish(b)
-        xf = jnp.where(b.alive[:, None], xf, b.x)
-        vf = jnp.where(b.alive[:, None], vf, 0.0)
-        outside = b.alive[:, None] & ((xf < 0) | (xf > bx))
-        end_set = broad.touching(
-            cand, xf, b.radius, b.alive,
-            lambda c: resting.end_slack(b.radius, b.v_rest, c, tol, dt), config.contacts)
+        with jax.named_scope("flight"):
+            xf, vf = path.finish(b)
+            xf = jnp.where(b.alive[:, None], xf, b.x)
+            vf = jnp.where(b.alive[:, None], vf, 0.0)
+            outside = b.alive[:, None] & ((xf < 0) | (xf > bx))
+            end_set = broad.touching(
+                cand, xf, b.radius, b.alive,
+                lambda c: resting.end_slack(b.radius, b.v_rest, c, tol, dt),
+                config.contacts)
 
-        def settle(sets, per_slot, params, b, xf, vf, j_wall_s, bx, a_scale):
-            end_set, start_set = sets
-            xf, n_over, max_over = resting.project(xf, b.radius, b.mass, b.alive,
-                                                   end_set, tol, bx, sweeps)
-            vf, j_wall_r, j_pair_r = resting.rest(xf, vf, b.radius, b.mass, b.alive,
-                                                  b.v_rest, end_set, tol, bx, dt, sweeps,
-                                                  a_scale)
-            j_wall = j_wall_s * dt + j_wall_r
-            vf, wf, j_fric = resting.friction(
-                params, xf, vf, b.w, b.radius, b.mass, b.alive, j_wall,
-                ((end_set, j_pair_r), (start_set, per_slot[0] * dt)))
-            return (xf, vf, wf, n_over, max_over, j_wall, j_fric), []
+        with jax.named_scope("settle"):
+            def settle(sets, per_slot, params, b, xf, vf, j_wall_s, bx, a_scale):
+                end_set, start_set = sets
+                with jax.named_scope("project"):
+                    xf, n_over, max_over = resting.project(xf, b.radius, b.mass, b.alive,
+                                                           end_set, tol, bx, sweeps)
+                with jax.named_scope("rest"):
+                    vf, j_wall_r, j_pair_r = resting.rest(
+                        xf, vf, b.radius, b.mass, b.alive, b.v_rest, end_set, tol, bx, dt,
+                        sweeps, a_scale)
+                j_wall = j_wall_s * dt + j_wall_r
+                with jax.named_scope("friction"):
+                    vf, wf, j_fric = resting.friction(
+                        params, xf, vf, b.w, b.radius, b.mass, b.alive, j_wall,
+                        ((end_set, j_pair_r), (start_set, per_slot[0] * dt)))
+                return (xf, vf, wf, n_over, max_over, j_wall, j_fric), []
 
-        (xf, vf, wf, n_over, max_over, j_wall, j_fric), _ = resting.on_used(
-            settle, [end_set, start_set], [j_pair_s], params, b, xf, vf, j_wall_s, bx,
-            a_scale)
+            (xf, vf, wf, n_over, max_over, j_wall, j_fric), _ = resting.on_used(
+                settle, [end_set, start_set], [j_pair_s], params, b, xf, vf, j_wall_s, bx,
+                a_scale)
 
         status = jnp.zeros((), jnp.int32)
         status |= jnp.where(nbrs.did_overflow, int(Status.NEIGHBOR_OVERFLOW), 0)
