@@ -190,14 +190,8 @@ def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
     n_slots = q.shape[0]
     mi, mj = mass[pi], mass[pj]
 
-    def walls(q):
-        dq = jnp.where((lo & (q < 0)) | (hi & (q > 0)), -q, 0.0)
-        return q + dq, dq
-
     def sweep(carry):
-        q, wall_dq, pair_fn, held, _ = carry
-        q, dq = walls(q)
-        wall_dq = wall_dq + dq
+        q, pair_fn, held, _ = carry
         press = _dot(n, q[pi] - q[pj])
         act = touch & (press > 0)
         hi_, hj_ = held[pi], held[pj]
@@ -217,16 +211,21 @@ def cancel(q, n, touch, lo, hi, mass, pairs, sweeps: int):
         # A pair of two held bodies presses on but moves nothing (both weights are
         # 0): a sweep whose only active pairs are such changes nothing, and neither
         # would the next, so the sweeps stop there.
-        return q, wall_dq, pair_fn, held, jnp.any(act & ~(hi_ & hj_))
+        return q, pair_fn, held, jnp.any(act & ~(hi_ & hj_))
 
-    # The sums start at zero but follow q (jaxcoh.tangents: one trace of the sweep).
-    sums = tangents.instantiate((jnp.zeros_like(q), jnp.zeros_like(mi)), q)
-    carry = tangents.batch_like((q, *sums, jnp.any(lo | hi, axis=-1), jnp.asarray(True)),
+    # The walls act once, before the sweeps: a body at a wall is held from the start
+    # (its weight in every pair is 0), so no sweep changes its q and a wall pass
+    # after any sweep would find nothing to cancel (it was a pass over every body per
+    # sweep: 0.34-0.43 ms of the 2.6 ms step of benchmarks/phases.py's 2-D case).
+    wall_dq = jnp.where((lo & (q < 0)) | (hi & (q > 0)), -q, 0.0)
+    q = q + wall_dq
+    # The sum starts at zero but follows q (jaxcoh.tangents: one trace of the sweep).
+    pair_fn = tangents.instantiate(jnp.zeros_like(mi), q)
+    carry = tangents.batch_like((q, pair_fn, jnp.any(lo | hi, axis=-1), jnp.asarray(True)),
                                 (q, n, mi))
-    q, wall_dq, pair_fn, _, _ = tangents.until(sweeps, lambda _, c: _remat(sweep)(c),
-                                               carry, lambda c: c[-1], early=False)
-    q, dq = walls(q)
-    return q, wall_dq + dq, pair_fn
+    q, pair_fn, _, _ = tangents.until(sweeps, lambda _, c: _remat(sweep)(c), carry,
+                                      lambda c: c[-1], early=False)
+    return q, wall_dq, pair_fn
 
 
 def support(b, pairs, tol, box, dt, sweeps: int, a_scale):

@@ -1,0 +1,82 @@
+"""resting.cancel, the Jacobi sweeps behind the resting contacts, against closed forms.
+
+The walls cancel the part of a rate into them; a pair cancels its approach with
+equal and opposite changes split by mass (the plastic impulse m* v_rel); a body at a
+wall is immovable for its pairs, so a stack of k bodies settles one level a sweep.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from jaxcoh import broad, resting
+
+
+def _pairs(i, j):
+    return broad.Pairs(i=jnp.asarray(i), j=jnp.asarray(j), valid=jnp.ones(len(i), bool),
+                       count=jnp.asarray(len(i)))
+
+
+@functools.partial(jax.jit, static_argnames="sweeps")
+def _cancel(q, n, touch, lo, hi, mass, pairs, sweeps):
+    return resting.cancel(q, n, touch, lo, hi, mass, pairs, sweeps)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_stack_on_the_floor_settles_one_level_a_sweep(dtype):
+    """Four equal bodies stacked on the floor, each accelerating at -g: after k - 1
+    sweeps none accelerates into its support; the floor cancels the bottom body's g
+    alone, and each pair carries the m g of the body it holds. One sweep fewer
+    leaves the top body falling."""
+    k, g, m = 4, 9.81, 2.5
+    q = jnp.tile(jnp.asarray([0.0, -g], dtype), (k, 1))
+    n = jnp.tile(jnp.asarray([0.0, 1.0], dtype), (k - 1, 1))  # from i (below) to j
+    pairs = _pairs(np.arange(k - 1), np.arange(1, k))
+    lo = jnp.zeros((k, 2), bool).at[0, 1].set(True)
+    hi = jnp.zeros((k, 2), bool)
+    mass = jnp.full((k,), m, dtype)
+    touch = jnp.ones(k - 1, bool)
+    q1, wall_dq, pair_fn = _cancel(q, n, touch, lo, hi, mass, pairs, k - 1)
+    np.testing.assert_array_equal(np.asarray(q1), 0.0)
+    want_wall = np.zeros((k, 2))
+    want_wall[0, 1] = g
+    np.testing.assert_allclose(np.asarray(wall_dq), want_wall, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(pair_fn), m * g, rtol=1e-6)
+    q2, _, _ = _cancel(q, n, touch, lo, hi, mass, pairs, k - 2)
+    np.testing.assert_allclose(np.asarray(q2[-1]), [0.0, -g], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(q2[:-1]), 0.0)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_walls_cancel_only_the_normal_part_into_them(dtype):
+    """A body at the left wall moving into it and up keeps its upward part; one at
+    the right wall moving away from it is left alone; the change is the wall's."""
+    q = jnp.asarray([[-1.0, 2.0], [-3.0, 0.5]], dtype)
+    lo = jnp.asarray([[True, False], [False, False]])
+    hi = jnp.asarray([[False, False], [True, False]])
+    no_pairs = _pairs(np.zeros(1, int), np.ones(1, int))
+    n = jnp.asarray([[1.0, 0.0]], dtype)
+    q1, wall_dq, pair_fn = _cancel(q, n, jnp.zeros(1, bool), lo, hi, jnp.ones(2, dtype),
+                                   no_pairs, 8)
+    np.testing.assert_array_equal(np.asarray(q1), [[0.0, 2.0], [-3.0, 0.5]])
+    np.testing.assert_array_equal(np.asarray(wall_dq), [[1.0, 0.0], [0.0, 0.0]])
+    np.testing.assert_array_equal(np.asarray(pair_fn), 0.0)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_free_pair_stops_plastically_with_momentum_kept(dtype):
+    """Two free bodies (masses 1 and 3) approaching head on at 1 and -1: both end at
+    the centre-of-mass rate -0.5, and the pair's impulse is m* v_rel = 0.75 x 2."""
+    q = jnp.asarray([[1.0, 0.0], [-1.0, 0.0]], dtype)
+    mass = jnp.asarray([1.0, 3.0], dtype)
+    none = jnp.zeros((2, 2), bool)
+    q1, wall_dq, pair_fn = _cancel(q, jnp.asarray([[1.0, 0.0]], dtype), jnp.ones(1, bool),
+                                   none, none, mass, _pairs([0], [1]), 8)
+    np.testing.assert_allclose(np.asarray(q1), [[-0.5, 0.0], [-0.5, 0.0]], rtol=1e-6)
+    np.testing.assert_array_equal(np.asarray(wall_dq), 0.0)
+    np.testing.assert_allclose(np.asarray(pair_fn), [1.5], rtol=1e-6)
