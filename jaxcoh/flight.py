@@ -92,8 +92,8 @@ class Deterministic:
         leading shape.
         """
         pos = r["x"] + r["u"] * s[:, None] + 0.5 * r["alpha"] * (s * s)[:, None]
-        phi1, _ = fluid.flight_factors(r["lam"], s)
-        vel = r["v"] * jnp.exp(-r["lam"] * s)[:, None] + r["acc"] * phi1[:, None]
+        phi1, _, decay = fluid.flight_terms(r["lam"], s)
+        vel = r["v"] * decay[:, None] + r["acc"] * phi1[:, None]
         noise = self.thermal(r, s)
         if noise is not None:
             vel = vel + noise[1]

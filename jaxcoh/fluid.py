@@ -25,35 +25,63 @@ import jax.numpy as jnp
 from jaxcoh.config import Config
 from jaxcoh.params import Params
 
+#: Below this c the series of e1(c) = (1 - e^{-c}) / c is used (4 terms: exact to
+#: round-off in float64 there; the expm1 form itself has no cancellation).
+_E1_SERIES_BELOW = 1e-4
+#: Below this c the series of e2(c) = (c - 1 + e^{-c}) / c^2 is used: the closed form
+#: loses 2 eps / c to cancellation (1e-4 relative in float32 at c = 1e-3, where the
+#: series once stopped); 10 terms keep the series to round-off up to here.
+_E2_SERIES_BELOW = 0.15
+_E2_SERIES = tuple((-1.0) ** k / math.factorial(k + 2) for k in range(10))
+
+
+def _e_terms(c):
+    """(e1(c), e2(c)) from one ``expm1`` (double-where safe at c -> 0)."""
+    small = c < _E1_SERIES_BELOW
+    cs = jnp.where(small, 1.0, c)
+    em = jnp.expm1(-cs)
+    e1 = jnp.where(small, 1.0 - c / 2.0 + c * c / 6.0 - c**3 / 24.0, -em / cs)
+    series = _E2_SERIES[-1]
+    for coef in _E2_SERIES[-2::-1]:
+        series = coef + c * series
+    # cs + em is finite wherever the series is not taken (cs >= 1e-4 or cs = 1).
+    e2 = jnp.where(c < _E2_SERIES_BELOW, series, (cs + em) / (cs * cs))
+    return e1, e2
+
 
 def _e1(c):
     """(1 - e^{-c}) / c, stable at c -> 0 (double-where safe)."""
-    small = c < 1e-4
-    cs = jnp.where(small, 1.0, c)
-    big = -jnp.expm1(-cs) / cs
-    series = 1.0 - c / 2.0 + c * c / 6.0
-    return jnp.where(small, series, big)
+    return _e_terms(c)[0]
 
 
 def _e2(c):
     """(c - 1 + e^{-c}) / c^2, stable at c -> 0 (double-where safe)."""
-    small = c < 1e-3
-    cs = jnp.where(small, 1.0, c)
-    big = (cs + jnp.expm1(-cs)) / (cs * cs)
-    series = 0.5 - c / 6.0 + c * c / 24.0 - c**3 / 120.0
-    return jnp.where(small, series, big)
+    return _e_terms(c)[1]
 
 
 def flight_factors(lam, s):
     """phi1(s), phi2(s) of the exact linear-drag flight; lam, s broadcastable."""
+    phi1, phi2, _ = flight_terms(lam, s)
+    return phi1, phi2
+
+
+def flight_terms(lam, s):
+    """(phi1(s), phi2(s), e^{-lam s}) of the exact linear-drag flight, from one
+    ``expm1`` (lam, s broadcastable; stable as lam s -> 0, double-where safe).
+
+    One transcendental per body, shared by the three: XLA:CPU evaluated
+    :func:`_e1`, :func:`_e2` and ``exp`` separately in every fusion that read
+    them, and :func:`fly` of 1e4 bodies in 2-D took 200 us on a 2-core CPU (52 us
+    like this).
+    """
     c = lam * s
-    return s * _e1(c), s * s * _e2(c)
+    e1, e2 = _e_terms(c)
+    return s * e1, s * s * e2, 1.0 - c * e1
 
 
 def fly(x, v, lam, a, s):
     """Exact free flight over time s: returns (x(s), v(s)). Shapes (..., dim)."""
-    phi1, phi2 = flight_factors(lam[..., None], s[..., None])
-    decay = jnp.exp(-lam * s)[..., None]
+    phi1, phi2, decay = (t[..., None] for t in flight_terms(lam, s))
     return x + v * phi1 + a * phi2, v * decay + a * phi1
 
 

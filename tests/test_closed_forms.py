@@ -496,3 +496,30 @@ def test_oblique_wall_stick_and_slide(f, v_after, w_after):
         n = np.array([0.0, -1.0, 0.0])
         vc = np.asarray(s.velocity[0]) + np.cross(np.asarray(s.spin[0]), r * n)
         assert abs(vc[0]) < 1e-12 and abs(vc[2]) < 1e-12
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_flight_terms_and_their_derivatives_match_the_exponentials(dtype):
+    """fluid.flight_terms (phi1, phi2, e^{-lam s}) from one expm1 against the closed
+    forms (1 - e^{-c}) / lam, (s - phi1) / lam, e^{-c} for c = lam s from 1e-8 to 50,
+    and their s-derivatives d phi2/ds = phi1, d phi1/ds = e^{-c} (finite at c -> 0:
+    the series branches, double-where safe)."""
+    lam = dtype(1e4)
+    c = np.concatenate([np.geomspace(1e-8, 50.0, 60), [0.0]])
+    s = jnp.asarray(c / 1e4, dtype)
+    phi1, phi2, decay = fluid.flight_terms(lam, s)
+    exact1 = -np.expm1(-c) / 1e4
+    # e2(c) = (c - 1 + e^{-c}) / c^2 = sum_k (-c)^k / (k + 2)!, to round-off in float64
+    # (30 terms below c = 1; the closed form above, where it loses < 2 eps / c).
+    series = sum((-c) ** k / math.factorial(k + 2) for k in range(30))
+    closed = (c + np.expm1(-c)) / np.where(c > 0, c, 1.0) ** 2
+    exact2 = (c / 1e4) ** 2 * np.where(c < 1.0, series, closed)
+    eps = np.finfo(dtype).eps
+    np.testing.assert_allclose(np.asarray(phi1), exact1, rtol=8 * eps, atol=0)
+    np.testing.assert_allclose(np.asarray(phi2), exact2, rtol=32 * eps, atol=0)
+    np.testing.assert_allclose(np.asarray(decay), np.exp(-c), rtol=8 * eps, atol=eps)
+    d1 = jax.vmap(jax.grad(lambda t: fluid.flight_terms(lam, t)[0]))(s)
+    d2 = jax.vmap(jax.grad(lambda t: fluid.flight_terms(lam, t)[1]))(s)
+    assert np.all(np.isfinite(np.asarray(d1))) and np.all(np.isfinite(np.asarray(d2)))
+    np.testing.assert_allclose(np.asarray(d1), np.exp(-c), rtol=64 * eps, atol=2 * eps)
+    np.testing.assert_allclose(np.asarray(d2), exact1, rtol=64 * eps, atol=0)
