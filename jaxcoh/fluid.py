@@ -30,7 +30,8 @@ from jaxcoh.params import Params
 _E1_SERIES_BELOW = 1e-4
 #: Below this c the series of e2(c) = (c - 1 + e^{-c}) / c^2 is used: the closed form
 #: loses 2 eps / c to cancellation (1e-4 relative in float32 at c = 1e-3, where the
-#: series once stopped); 10 terms keep the series to round-off up to here.
+#: series once stopped); the series keeps to round-off up to here with 6 terms in
+#: float32, 10 in float64 (its first term left out is below eps / 4 at c = 0.15).
 _E2_SERIES_BELOW = 0.15
 _E2_SERIES = tuple((-1.0) ** k / math.factorial(k + 2) for k in range(10))
 
@@ -41,8 +42,9 @@ def _e_terms(c):
     cs = jnp.where(small, 1.0, c)
     em = jnp.expm1(-cs)
     e1 = jnp.where(small, 1.0 - c / 2.0 + c * c / 6.0 - c**3 / 24.0, -em / cs)
-    series = _E2_SERIES[-1]
-    for coef in _E2_SERIES[-2::-1]:
+    coefs = _E2_SERIES[:6] if jnp.finfo(jnp.result_type(c)).bits <= 32 else _E2_SERIES
+    series = coefs[-1]
+    for coef in coefs[-2::-1]:
         series = coef + c * series
     # cs + em is finite wherever the series is not taken (cs >= 1e-4 or cs = 1).
     e2 = jnp.where(c < _E2_SERIES_BELOW, series, (cs + em) / (cs * cs))
