@@ -281,12 +281,15 @@ def list_reach(radius, alive, travel):
 
 
 #: :func:`candidates` gathers a list of at least this many entries column by column
-#: (below, two row gathers: the settled demo's 32808-entry pass 158-177 -> 85-143 us;
-#: from it, a gather per column: a jitted step of the 3-D reference case at N = 1e4,
-#: 1.3e6 entries, 55-60 -> 41-53 ms on the 2-core box, alternated processes; its
-#: 10-step rollout unchanged within noise, 23-30 ms a step either way). Between the
-#: two sizes measured; not an optimum.
-COLUMNS_FROM = 2**18
+#: (below, two row gathers). Measured again on jax 0.10.2 (2-core box, the pass
+#: alone jitted, medians of 100-200 calls, the two ways alternated in one process):
+#: column gathers win from 27616 entries (throughput.py's 2-D gas at N = 3e3:
+#: 257-323 -> 103-124 us; the demo's 32808-entry list: 323-386 -> 204-254 us;
+#: N = 1e4, 100480 entries: 426-471 -> 241-250 us; 3-D N = 3e3, 130464 entries:
+#: 544-972 -> 211-264 us), rows at 7926 entries and below (3-D N = 300: 82-90
+#: against 112-145 us). Until 2026-12-25 this was 2**18 from an older measurement
+#: (the demo's pass then 158-177 us by columns, 85-143 by rows).
+COLUMNS_FROM = 2**14
 
 
 def candidates(idx, x, radius, alive, travel, size: int) -> Pairs:
