@@ -188,7 +188,11 @@ def main(argv=None):
                    help="an XLA option over jaxcoh's (jaxcoh.compiling), e.g. "
                         "xla_cpu_use_fusion_emitters=true; repeatable")
     p.add_argument("--json", action="store_true")
+    p.add_argument("--quick", action="store_true",
+                   help="20 steps, 3 repeats (run_all.py --quick)")
     args = p.parse_args(argv)
+    if args.quick:
+        args.steps, args.repeats = min(args.steps, 20), min(args.repeats, 3)
     out = profile(args.case, args.dim, int(args.n), args.steps, args.repeats, args.top,
                   dict(_option(o) for o in args.xla))
     if args.json:

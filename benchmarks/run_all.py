@@ -37,6 +37,7 @@ SCRIPTS = [
     ("startup", "startup.py", []),
     ("rebuild", "rebuild.py", []),
     ("placement", "placement.py", []),
+    ("phases", "phases.py", []),
 ]
 
 
