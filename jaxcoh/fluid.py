@@ -68,17 +68,20 @@ def flight_factors(lam, s):
 
 
 def flight_terms(lam, s):
-    """(phi1(s), phi2(s), e^{-lam s}) of the exact linear-drag flight, from one
-    ``expm1`` (lam, s broadcastable; stable as lam s -> 0, double-where safe).
+    """(phi1(s), phi2(s), e^{-lam s}) of the exact linear-drag flight (lam, s
+    broadcastable; stable as lam s -> 0, double-where safe).
 
-    One transcendental per body, shared by the three: XLA:CPU evaluated
-    :func:`_e1`, :func:`_e2` and ``exp`` separately in every fusion that read
-    them, and :func:`fly` of 1e4 bodies in 2-D took 200 us on a 2-core CPU (52 us
-    like this).
+    phi1 and phi2 share one ``expm1`` per body: XLA:CPU evaluated :func:`_e1`,
+    :func:`_e2` and ``exp`` separately in every fusion that read them, and
+    :func:`fly` of 1e4 bodies in 2-D took 200 us on a 2-core CPU (70-80 us like
+    this). The decay stays ``exp(-c)``: as 1 - c e1 (52-70 us) a vmapped ensemble
+    no longer ended where its members' single runs do, the two programs rounding
+    differently somewhere (test_members_with_cell_lists_equal_their_single_runs: 6e-9
+    m apart after 150 steps of a 400-body gas, against 1e-12).
     """
     c = lam * s
     e1, e2 = _e_terms(c)
-    return s * e1, s * s * e2, 1.0 - c * e1
+    return s * e1, s * s * e2, jnp.exp(-c)
 
 
 def fly(x, v, lam, a, s):
