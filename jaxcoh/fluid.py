@@ -61,12 +61,6 @@ def _e2(c):
     return _e_terms(c)[1]
 
 
-def flight_factors(lam, s):
-    """phi1(s), phi2(s) of the exact linear-drag flight; lam, s broadcastable."""
-    phi1, phi2, _ = flight_terms(lam, s)
-    return phi1, phi2
-
-
 def flight_terms(lam, s):
     """(phi1(s), phi2(s), e^{-lam s}) of the exact linear-drag flight (lam, s
     broadcastable; stable as lam s -> 0, double-where safe).
