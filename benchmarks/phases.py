@@ -97,23 +97,16 @@ def self_times(trace_dir: str) -> tuple[collections.Counter, collections.Counter
 def make_case(case: str, dim: int, n: int, k: int):
     """(config, params, state, nbrs) of a benchmark case, buffers as its script
     sizes them."""
-    from benchmarks import common
-
     if case == "throughput":
-        from benchmarks import throughput
+        from benchmarks import common, throughput
 
         config, params, state, nbrs = throughput.make_case(dim, n)
         config, nbrs, _, _ = common.fitted_rollout_runner(config, params, state, nbrs, k)
         return config, params, state, nbrs
-    import jaxcoh as jc
-    from benchmarks.reference_seed import seed_case
+    from benchmarks.reference_seed import jaxcoh_case
     from jaxcoh import simulate
 
-    pos, vel, rad, box, dt = seed_case(n, dim=3)
-    config = jc.Config(dim=3, box=(box,) * 3, dt=dt, capacity=n, drag="stokes")
-    params = jc.Params.tio2(3)
-    state = jc.init_state(config, params, pos, rad, velocity=vel)
-    nbrs = common.allocate(config, state)
+    config, params, state, nbrs = jaxcoh_case(n, dim=3)
     return simulate.sized(config, params, state, nbrs), params, state, nbrs
 
 

@@ -603,6 +603,19 @@ def seed_case(N, *, dim=3, diameter=1e-6, density=4230.0, volume_fraction=0.05,
 MIN_TIMED_S = 0.25
 
 
+def jaxcoh_case(N, *, dim=3, seed=0, **case_kw):
+    """``(config, params, state, nbrs)`` of :func:`seed_case` for jaxcoh: Stokes drag
+    (the seed's f(Re) = 1), gravity, cohesion, the benchmarks' list."""
+    import jaxcoh as jc
+    from benchmarks import common
+
+    pos, vel, rad, box, dt = seed_case(N, dim=dim, seed=seed, **case_kw)
+    config = jc.Config(dim=dim, box=(box,) * dim, dt=dt, capacity=N, drag="stokes")
+    params = jc.Params.tio2(dim)
+    state = jc.init_state(config, params, pos, rad, velocity=vel)
+    return config, params, state, common.allocate(config, state)
+
+
 def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
     """Seconds per jaxcoh step on the same particles, box and dt as ``time_per_step``.
 
@@ -613,14 +626,9 @@ def jaxcoh_time_per_step(N, *, dim=3, repeats=3, k=None, seed=0, **case_kw):
     per call, calls per timing, status bits, candidate and buffer sizes of the last
     call).
     """
-    import jaxcoh as jc
     from benchmarks import common
 
-    pos, vel, rad, box, dt = seed_case(N, dim=dim, seed=seed, **case_kw)
-    config = jc.Config(dim=dim, box=(box,) * dim, dt=dt, capacity=N, drag="stokes")
-    params = jc.Params.tio2(dim)
-    state = jc.init_state(config, params, pos, rad, velocity=vel)
-    nbrs = common.allocate(config, state)
+    config, params, state, nbrs = jaxcoh_case(N, dim=dim, seed=seed, **case_kw)
     k = k or int(max(4, min(100, 2e5 // N)))
     run = common.rollout_runner(config, params, state, nbrs, k)
     compile_s = common.timed(run)
