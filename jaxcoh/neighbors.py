@@ -194,15 +194,21 @@ def needs_rebuild(position, reference, reach, radius, movers: bool = False):
     n = x.shape[0]
     d = jnp.sqrt(jnp.sum((x - reference) ** 2, axis=-1))
     q = jnp.where(reach > 0, d + reach, 0.0)
-    first = jnp.argmax(q)
-    top2 = q[first] + jnp.max(jnp.where(jnp.arange(n) == first, 0.0, q))
+    # The two largest q from plain reductions (q >= 0): the largest, and either it
+    # again (when two bodies hold it) or the largest of the others. XLA:CPU's
+    # argmax is a variadic reduce, 50 us over 1e4 bodies, a max 5 us.
+    q_max = jnp.max(q)
+    top = q == q_max
+    second = jnp.where(jnp.sum(top, dtype=jnp.int32) > 1, q_max,
+                       jnp.max(jnp.where(top, 0.0, q)))
+    top2 = q_max + second
     bound = (1.0 - REBUILD_MARGIN) * radius
     if not movers:
         return ~(top2 < bound)
     k = min(n, MOVERS)
 
     def movers_meet(_):
-        mover = (q >= bound - q[first]) & (reach > 0)
+        mover = (q >= bound - q_max) & (reach > 0)
         (m,) = jnp.nonzero(mover, size=k, fill_value=n)
         ok = m < n
         m = jnp.minimum(m, n - 1)

@@ -146,6 +146,32 @@ def test_list_kept_only_while_it_holds_every_pair_that_can_touch(dim):
     np.testing.assert_array_equal(np.asarray(out.nl.reference_position), pos)
 
 
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_rebuild_bound_sums_the_two_largest_reaches_ties_included(dtype):
+    """needs_rebuild's bound (no movers): the list is rebuilt once the two largest
+    q = move + reach sum to the list radius (less REBUILD_MARGIN). At the build
+    positions q is the reach: two bodies tied for the largest count twice, the
+    largest is not counted twice when it stands alone, and a dead slot (reach 0)
+    counts nothing however far it moved."""
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 needs jax_enable_x64")
+    x = jnp.zeros((6, 2), dtype)
+    rebuild = jax.jit(nb.needs_rebuild)
+
+    def needs(reach, radius, moved=x):
+        return bool(rebuild(moved, x, jnp.asarray(reach, dtype), dtype(radius)))
+
+    tied = [0.3, 0.1, 0.3, 0.05, 0.0, 0.0]       # two largest: 0.3 + 0.3
+    assert needs(tied, 0.59) and not needs(tied, 0.61)
+    alone = [0.3, 0.25, 0.1, 0.25, 0.0, 0.0]     # two largest: 0.3 + 0.25
+    assert needs(alone, 0.54) and not needs(alone, 0.56)
+    # Slot 4 is dead (reach 0) and far from where it was built: no rebuild.
+    far = x.at[4].set(10.0)
+    assert not needs(alone, 0.56, far)
+    # Alive, the same move is counted (10 + 0.01 + 0.3).
+    assert needs([0.3, 0.25, 0.1, 0.25, 0.01, 0.0], 0.56, far)
+
+
 def test_far_apart_movers_keep_the_list_and_meeting_movers_rebuild_it(monkeypatch):
     """needs_rebuild past the two-largest-moves bound: two bodies far apart that each
     jump 0.6 of the list radius (a merge's jump to a centre of mass; the bound alone
