@@ -263,9 +263,15 @@ def reach(path, b, dt):
 
     The factor 2 on the slope covers the change of path at an event within the step.
     """
-    speed = contact.safe_norm(jax.lax.stop_gradient(path.slope(b)))
-    alpha = contact.safe_norm(jax.lax.stop_gradient(path.curvature(b)))
-    return 2.0 * speed * dt + 0.5 * alpha * dt * dt
+    u = jax.lax.stop_gradient(path.slope(b))
+    alpha = jax.lax.stop_gradient(path.curvature(b))
+
+    def norm(a):  # |a| from the components' slices, not a reduce over them
+        s = functools.reduce(jnp.add, [a[:, k] * a[:, k] for k in range(a.shape[-1])])
+        return jnp.sqrt(s)
+
+    # Written out once: its three readers would each evaluate the chain again.
+    return jax.lax.optimization_barrier(2.0 * norm(u) * dt + 0.5 * norm(alpha) * dt * dt)
 
 
 #: Touching bodies qualify as candidates up to this fraction of r past contact.
