@@ -80,3 +80,41 @@ def test_free_pair_stops_plastically_with_momentum_kept(dtype):
     np.testing.assert_allclose(np.asarray(q1), [[-0.5, 0.0], [-0.5, 0.0]], rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(wall_dq), 0.0)
     np.testing.assert_allclose(np.asarray(pair_fn), [1.5], rtol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_projection_puts_every_centre_at_least_r_from_the_walls(dtype):
+    """resting.project at the walls: a centre within the overlap tolerance of a wall
+    (not counted as an overlap) and one beyond it (counted) both end exactly r from
+    it; a free body and a dead slot inside a wall are left as they are, bit for
+    bit; with no wall overlap at all nothing moves."""
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 needs jax_enable_x64")
+    r, tol = 0.1, 1e-3
+    box = jnp.asarray([1.0, 1.0], dtype)
+    radius = jnp.full((4,), r, dtype)
+    mass = jnp.ones((4,), dtype)
+    alive = jnp.asarray([True, True, True, False])
+    no_pairs = broad.Pairs(i=jnp.zeros(1, int), j=jnp.ones(1, int),
+                           valid=jnp.zeros(1, bool), count=jnp.asarray(0))
+    project = jax.jit(lambda x: resting.project(x, radius, mass, alive, no_pairs, tol,
+                                                box, 8))
+    x = jnp.asarray([[r * (1 - tol / 2), 0.5],    # inside the tolerance: not counted
+                     [0.5, 1.0 - r * (1 - 2 * tol)],  # beyond it: counted
+                     [0.5, 0.5], [0.05, 0.05]], dtype)
+    xp, n_over, max_over = project(x)
+    want = np.asarray(x).copy()
+    want[0, 0] = np.asarray(radius)[0]
+    want[1, 1] = np.asarray(box[1] - radius[1])
+    np.testing.assert_array_equal(np.asarray(xp), want)
+    assert int(n_over) == 1
+    np.testing.assert_allclose(float(max_over), 2 * tol, rtol=1e-3)
+    # The one within the tolerance alone: no overlap counted, still put at r.
+    band = x.at[1, 1].set(0.5)
+    xb, n_over, _ = project(band)
+    np.testing.assert_array_equal(np.asarray(xb), np.asarray(band.at[0, 0].set(radius[0])))
+    assert int(n_over) == 0
+    free = x.at[0, 0].set(2 * r).at[1, 1].set(0.5)
+    xq, n_over, max_over = project(free)
+    np.testing.assert_array_equal(np.asarray(xq), np.asarray(free))
+    assert int(n_over) == 0 and float(max_over) == 0.0
