@@ -394,8 +394,7 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     rel_pair, rel_wall = overlaps(x, radius, alive, pairs, box)
     n_over = (jnp.sum(rel_pair > tol, dtype=jnp.int32)
               + jnp.sum(rel_wall > tol, dtype=jnp.int32))
-    max_wall = jnp.max(rel_wall, initial=0.0)
-    max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), max_wall)
+    max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), jnp.max(rel_wall, initial=0.0))
 
     def solve(early):
         return lambda *a: _project_sweeps(*a, tol=tol, sweeps=sweeps, early=early)
@@ -403,15 +402,10 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     # The sweeps stop once one moves nothing (forwards the loop ends there).
     x = jax.lax.cond(n_over > 0, tangents.forward_only(solve(True), solve(False)),
                      lambda x, *_: x, x, radius, mass, alive, pairs, box)
+    r = radius[:, None]
     # Walls are immovable: every centre ends at least r from every wall, exactly.
-    # Without sweeps and with every centre at least r from every wall already (no
-    # wall overlap at all), the clamp would change nothing: it is skipped (a pass
-    # over every body and component; 2-D N = 1e4: ~45 us a step).
-    def clamp(x):
-        lo = jnp.minimum(radius[:, None], 0.5 * box)
-        return jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
-
-    x = jax.lax.cond((n_over > 0) | (max_wall > 0), clamp, lambda x: x, x)
+    lo = jnp.minimum(r, 0.5 * box)
+    x = jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
     return x, n_over, max_over
 
 
