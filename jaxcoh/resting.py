@@ -335,31 +335,19 @@ def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
         count = count.at[both].add(jnp.concatenate([on, on]).astype(v.dtype))
         ons.append((on, j_pair))
     scale_b = 1.0 / jnp.maximum(count, 1.0)
-
-    def walls(v, w, j_wall, scale_b):
-        wall_j = jnp.zeros_like(v)
-        dv = jnp.zeros_like(v)
-        dw = jnp.zeros_like(w)
-        for k in range(dim):
-            jn = jnp.abs(j_wall[:, k])
-            normal = (-jnp.sign(j_wall[:, k])[:, None]
-                      * jax.nn.one_hot(k, dim, dtype=v.dtype))
-            g_c = v + radius[:, None] * contact.cross_wn(w, normal)
-            g_ct = g_c - _dot(g_c, normal)[:, None] * normal
-            jt = contact.stick_or_slide(g_ct, mass, f * jn) * scale_b[:, None]
-            jt = jnp.where((jn > 0)[:, None], jt, 0.0)
-            dv = dv + jt / mass[:, None]
-            dw = dw + inv_i[:, None] * contact.cross_nj(normal, jt)
-            wall_j = wall_j + jt
-        return dv, dw, wall_j
-
-    def no_walls(v, w, *_):
-        return jnp.zeros_like(v), jnp.zeros_like(w), jnp.zeros_like(v)
-
-    # A step with no body at rest on a wall (a gas) skips the pass over every body
-    # and wall, which gives nothing then (2-D N = 1e4: one fusion of ~60 us a step).
-    dv, dw, wall_j = jax.lax.cond(jnp.any(j_wall != 0), walls, no_walls, v, w, j_wall,
-                                  scale_b)
+    wall_j = jnp.zeros_like(v)
+    dv = jnp.zeros_like(v)
+    dw = jnp.zeros_like(w)
+    for k in range(dim):
+        jn = jnp.abs(j_wall[:, k])
+        normal = -jnp.sign(j_wall[:, k])[:, None] * jax.nn.one_hot(k, dim, dtype=v.dtype)
+        g_c = v + radius[:, None] * contact.cross_wn(w, normal)
+        g_ct = g_c - _dot(g_c, normal)[:, None] * normal
+        jt = contact.stick_or_slide(g_ct, mass, f * jn) * scale_b[:, None]
+        jt = jnp.where((jn > 0)[:, None], jt, 0.0)
+        dv = dv + jt / mass[:, None]
+        dw = dw + inv_i[:, None] * contact.cross_nj(normal, jt)
+        wall_j = wall_j + jt
     for (pairs, _), on in zip(pair_sets, ons, strict=True):
         dvp, dwp = _pair_friction(f, x, v, w, radius, mass, pairs, on, count)
         dv, dw = dv + dvp, dw + dwp
