@@ -312,29 +312,18 @@ def _pair_friction(f, x, v, w, radius, mass, pairs, on, count):
     return dv, dw
 
 
-def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
-    """Coulomb friction at resting contacts, bounded by f times their normal impulse.
+def _gated(fn):
+    """``fn(on, *args)`` when ``on`` (a scalar), zeros shaped as its results else."""
+    def gated(on, *args):
+        def off(on, *args):
+            return jax.tree.map(jnp.zeros_like, jax.eval_shape(fn, on, *args))
+        return jax.lax.cond(on, fn, off, on, *args)
+    return gated
 
-    ``j_wall`` (n, dim) is the normal impulse the walls gave over the step;
-    ``pair_sets`` is a sequence of (pairs, normal impulse per pair) (the step-start
-    and step-end touching sets). The tangential impulse stops the contact-point slip
-    when (2/7) m* |G_ct| <= f J_n, else slides with f J_n (docs/physics.md 3), Jacobi
-    over contacts (scaled by the inverse contact count of the busier body); the
-    pair sets are applied after the walls, one after the other (for one contact,
-    bounds applied in turn equal the single bound f (J_1 + J_2)). Returns (v, w,
-    impulse given by the walls).
-    """
-    f = params.friction
-    dim = x.shape[-1]
-    inv_i = radius / contact.inertia(mass, radius)
-    count = jnp.sum(j_wall != 0, axis=-1).astype(v.dtype)
-    ons = []
-    for pairs, j_pair in pair_sets:
-        on = _pair_on(pairs, alive, j_pair)
-        both = jnp.concatenate([pairs.i, pairs.j])
-        count = count.at[both].add(jnp.concatenate([on, on]).astype(v.dtype))
-        ons.append((on, j_pair))
-    scale_b = 1.0 / jnp.maximum(count, 1.0)
+
+def _wall_friction(_, f, v, w, radius, mass, inv_i, j_wall, scale_b):
+    """:func:`friction`'s impulses at the walls: (dv, dw, wall impulse per body)."""
+    dim = v.shape[-1]
     wall_j = jnp.zeros_like(v)
     dv = jnp.zeros_like(v)
     dw = jnp.zeros_like(w)
@@ -348,6 +337,37 @@ def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
         dv = dv + jt / mass[:, None]
         dw = dw + inv_i[:, None] * contact.cross_nj(normal, jt)
         wall_j = wall_j + jt
+    return dv, dw, wall_j
+
+
+def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
+    """Coulomb friction at resting contacts, bounded by f times their normal impulse.
+
+    ``j_wall`` (n, dim) is the normal impulse the walls gave over the step;
+    ``pair_sets`` is a sequence of (pairs, normal impulse per pair) (the step-start
+    and step-end touching sets). The tangential impulse stops the contact-point slip
+    when (2/7) m* |G_ct| <= f J_n, else slides with f J_n (docs/physics.md 3), Jacobi
+    over contacts (scaled by the inverse contact count of the busier body); the
+    pair sets are applied after the walls, one after the other (for one contact,
+    bounds applied in turn equal the single bound f (J_1 + J_2)). Returns (v, w,
+    impulse given by the walls).
+    """
+    f = params.friction
+    inv_i = radius / contact.inertia(mass, radius)
+    count = jnp.sum(j_wall != 0, axis=-1).astype(v.dtype)
+    ons = []
+    for pairs, j_pair in pair_sets:
+        on = _pair_on(pairs, alive, j_pair)
+        both = jnp.concatenate([pairs.i, pairs.j])
+        count = count.at[both].add(jnp.concatenate([on, on]).astype(v.dtype))
+        ons.append((on, j_pair))
+    scale_b = 1.0 / jnp.maximum(count, 1.0)
+    # A program that is not differentiated skips the pass over every body and wall
+    # in a step with no body at rest on a wall (a gas), where it gives nothing (2-D
+    # N = 1e4: one fusion of ~60 us a step); differentiated, it always runs
+    # (tangents.forward_only): the derivative programs stay as they were.
+    dv, dw, wall_j = tangents.forward_only(_gated(_wall_friction), _wall_friction)(
+        jnp.any(j_wall != 0), f, v, w, radius, mass, inv_i, j_wall, scale_b)
     for (pairs, _), on in zip(pair_sets, ons, strict=True):
         dvp, dwp = _pair_friction(f, x, v, w, radius, mass, pairs, on, count)
         dv, dw = dv + dvp, dw + dwp
@@ -382,7 +402,8 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     rel_pair, rel_wall = overlaps(x, radius, alive, pairs, box)
     n_over = (jnp.sum(rel_pair > tol, dtype=jnp.int32)
               + jnp.sum(rel_wall > tol, dtype=jnp.int32))
-    max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), jnp.max(rel_wall, initial=0.0))
+    max_wall = jnp.max(rel_wall, initial=0.0)
+    max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), max_wall)
 
     def solve(early):
         return lambda *a: _project_sweeps(*a, tol=tol, sweeps=sweeps, early=early)
@@ -390,11 +411,25 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     # The sweeps stop once one moves nothing (forwards the loop ends there).
     x = jax.lax.cond(n_over > 0, tangents.forward_only(solve(True), solve(False)),
                      lambda x, *_: x, x, radius, mass, alive, pairs, box)
-    r = radius[:, None]
     # Walls are immovable: every centre ends at least r from every wall, exactly.
-    lo = jnp.minimum(r, 0.5 * box)
-    x = jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
+    # A program that is not differentiated skips the clamp when no sweep ran and
+    # every centre is at least r from every wall already (it changes nothing then;
+    # a pass over every body and component, 2-D N = 1e4: ~45 us a step).
+    x = tangents.forward_only(_kept_unless(_wall_clamp), _wall_clamp)(
+        (n_over > 0) | (max_wall > 0), x, radius, alive, box)
     return x, n_over, max_over
+
+
+def _wall_clamp(_, x, radius, alive, box):
+    lo = jnp.minimum(radius[:, None], 0.5 * box)
+    return jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
+
+
+def _kept_unless(fn):
+    """``fn(on, x, *args)`` when ``on`` (a scalar), ``x`` else."""
+    def kept(on, x, *args):
+        return jax.lax.cond(on, fn, lambda on, x, *_: x, on, x, *args)
+    return kept
 
 
 def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early: bool):
