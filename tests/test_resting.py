@@ -118,3 +118,56 @@ def test_projection_puts_every_centre_at_least_r_from_the_walls(dtype):
     xq, n_over, max_over = project(free)
     np.testing.assert_array_equal(np.asarray(xq), np.asarray(free))
     assert int(n_over) == 0 and float(max_over) == 0.0
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_wall_friction_rolls_or_slides_and_a_gas_gets_none(dtype):
+    """resting.friction at the floor (docs/physics.md 3), 2-D, f = 0.3: a sphere
+    sliding at u with a floor impulse J >= (2/7) m u / f sticks: v = 5/7 u, w =
+    -5/7 u / r (rolling: no contact-point slip); with J below that it slides: v = u -
+    f J / m, w = -(5/2) f J / (m r). A body with no wall impulse is left alone, and
+    with none at all (a gas) nothing changes. The step's program (walls skipped when
+    no body has a wall impulse) and the differentiated one (walls always, the primal
+    of a jvp) give the same values."""
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 needs jax_enable_x64")
+    import jaxcoh as jc
+
+    f, m, r, u = 0.3, 2.0, 0.01, 0.5
+    params = jc.Params.tio2(2).replace(friction=jnp.asarray(f, dtype))
+    stick_j, slide_j = 2.0 * (2 / 7) * m * u / f, 0.5 * (2 / 7) * m * u / f
+    x = jnp.asarray([[0.1, r], [0.3, r], [0.5, 0.5]], dtype)
+    v = jnp.asarray([[u, 0.0], [u, 0.0], [u, 0.2]], dtype)
+    w = jnp.zeros((3, 1), dtype)
+    radius = jnp.full((3,), r, dtype)
+    mass = jnp.full((3,), m, dtype)
+    alive = jnp.ones(3, bool)
+    j_wall = jnp.asarray([[0.0, stick_j], [0.0, slide_j], [0.0, 0.0]], dtype)
+    no_pairs = broad.Pairs(i=jnp.zeros(1, int), j=jnp.ones(1, int),
+                           valid=jnp.zeros(1, bool), count=jnp.asarray(0))
+    sets = ((no_pairs, jnp.zeros(1, dtype)),)
+
+    def run(p, j):
+        return resting.friction(p, x, v, w, radius, mass, alive, j, sets)
+
+    forward = jax.jit(run)
+    primal = jax.jit(lambda p, j: jax.jvp(lambda e: run(p.replace(friction=e), j),
+                                          (p.friction,), (jnp.ones((), dtype),))[0])
+    vf, wf, jw = forward(params, j_wall)
+    tol = dict(rtol=1e-5 if dtype == jnp.float32 else 1e-12)
+    np.testing.assert_allclose(np.asarray(vf[0]), [5 / 7 * u, 0.0], atol=1e-7, **tol)
+    np.testing.assert_allclose(float(wf[0, 0]), -5 / 7 * u / r, **tol)
+    np.testing.assert_allclose(np.asarray(vf[1]), [u - f * slide_j / m, 0.0], atol=1e-7,
+                               **tol)
+    np.testing.assert_allclose(float(wf[1, 0]), -2.5 * f * slide_j / (m * r), **tol)
+    np.testing.assert_array_equal(np.asarray(vf[2]), np.asarray(v[2]))
+    np.testing.assert_array_equal(np.asarray(wf[2]), 0.0)
+    np.testing.assert_allclose(np.asarray(jw), [m * (vf[0, 0] + vf[1, 0] - 2 * u), 0.0],
+                               **tol)
+    for got, want in zip(primal(params, j_wall), (vf, wf, jw), strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    gas = jnp.zeros_like(j_wall)
+    for out in (forward(params, gas), primal(params, gas)):
+        np.testing.assert_array_equal(np.asarray(out[0]), np.asarray(v))
+        np.testing.assert_array_equal(np.asarray(out[1]), 0.0)
+        np.testing.assert_array_equal(np.asarray(out[2]), 0.0)
