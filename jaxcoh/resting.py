@@ -312,13 +312,18 @@ def _pair_friction(f, x, v, w, radius, mass, pairs, on, count):
     return dv, dw
 
 
-def _gated(fn):
-    """``fn(on, *args)`` when ``on`` (a scalar), zeros shaped as its results else."""
+def _skipped_forwards(fn, idle):
+    """``fn(on, *args)``, except that a program that is not differentiated gives
+    ``idle(on, *args)`` (the same values, without the work) when the scalar ``on`` is
+    False. A derivative program always runs ``fn`` (:func:`jaxcoh.tangents.forward_only`):
+    a conditional there would change how XLA rounds it."""
     def gated(on, *args):
-        def off(on, *args):
-            return jax.tree.map(jnp.zeros_like, jax.eval_shape(fn, on, *args))
-        return jax.lax.cond(on, fn, off, on, *args)
-    return gated
+        return jax.lax.cond(on, fn, idle, on, *args)
+    return tangents.forward_only(gated, fn)
+
+
+def _no_wall_friction(_, f, v, w, *rest):
+    return jnp.zeros_like(v), jnp.zeros_like(w), jnp.zeros_like(v)
 
 
 def _wall_friction(_, f, v, w, radius, mass, inv_i, j_wall, scale_b):
@@ -366,7 +371,7 @@ def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
     # in a step with no body at rest on a wall (a gas), where it gives nothing (2-D
     # N = 1e4: one fusion of ~60 us a step); differentiated, it always runs
     # (tangents.forward_only): the derivative programs stay as they were.
-    dv, dw, wall_j = tangents.forward_only(_gated(_wall_friction), _wall_friction)(
+    dv, dw, wall_j = _skipped_forwards(_wall_friction, _no_wall_friction)(
         jnp.any(j_wall != 0), f, v, w, radius, mass, inv_i, j_wall, scale_b)
     for (pairs, _), on in zip(pair_sets, ons, strict=True):
         dvp, dwp = _pair_friction(f, x, v, w, radius, mass, pairs, on, count)
@@ -415,7 +420,7 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     # A program that is not differentiated skips the clamp when no sweep ran and
     # every centre is at least r from every wall already (it changes nothing then;
     # a pass over every body and component, 2-D N = 1e4: ~45 us a step).
-    x = tangents.forward_only(_kept_unless(_wall_clamp), _wall_clamp)(
+    x = _skipped_forwards(_wall_clamp, lambda on, x, *_: x)(
         (n_over > 0) | (max_wall > 0), x, radius, alive, box)
     return x, n_over, max_over
 
@@ -423,13 +428,6 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
 def _wall_clamp(_, x, radius, alive, box):
     lo = jnp.minimum(radius[:, None], 0.5 * box)
     return jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
-
-
-def _kept_unless(fn):
-    """``fn(on, x, *args)`` when ``on`` (a scalar), ``x`` else."""
-    def kept(on, x, *args):
-        return jax.lax.cond(on, fn, lambda on, x, *_: x, on, x, *args)
-    return kept
 
 
 def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early: bool):
