@@ -240,7 +240,7 @@ def pair_times(config, path, b: Bodies, ri, rj, cand, ub):
 
 
 def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t_abs,
-                 near_pair, tally: Tally, page: int):
+                 near_pair, tally: Tally, page: int, moved_m=None):
     """The pair part of a round on the candidate buffer's pages of ``page`` slots
     that hold candidates (a loop up to the count; forwards only): the times of
     impact page by page, the schedule on the whole buffer (the pages beyond the
@@ -248,7 +248,8 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
     compacted into pages of :data:`EVENT_PAGE` (each writes its events' rows of the
     bodies and tallies alone, never a pass over every body). Every body is in at
     most one accepted event, so a page changes only bodies no other page changes,
-    and the results are the whole buffer's."""
+    and the results are the whole buffer's. ``moved_m``: also the bodies of the
+    first ``moved_m`` accepted events (i sides, then j sides; :func:`wall_set`)."""
     n = b.x.shape[0]
     size = cand.size
     used = (jnp.minimum(cand.count, size) + page - 1) // page
@@ -298,7 +299,7 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
     local = jnp.arange(epage, dtype=jnp.int32)
 
     def apply_page(running, carry):
-        p, b, tally, soft_all = carry
+        p, b, tally, soft_all, moved = carry
         q = p * epage + local
         rows_k = jnp.minimum(broad.search(running, q + 1), size - 1)
         acc = q < n_pair
@@ -307,20 +308,34 @@ def _paged_pairs(config, law, params, path, b: Bodies, rows, t_wall, cand, ub, t
                                      take(rows, c.j), c, t_pair[rows_k], acc, None,
                                      t_abs, near_pair[rows_k], tally)
         soft_all = soft_all.at[jnp.where(acc, rows_k, size)].set(soft, mode="drop")
-        return p + 1, b, tally, soft_all
+        if moved_m is not None:  # the first moved_m events' bodies (wall_set)
+            to = jnp.where(acc & (q < moved_m), q, 2 * moved_m)
+            moved = moved.at[to].set(c.i, mode="drop").at[to + moved_m].set(
+                c.j, mode="drop")
+        return p + 1, b, tally, soft_all, moved
 
     def pairs_on(args):
         b, tally = args
         # The accepted events, compacted page by page (the q-th accepted candidate
         # is the first with a running count of q): the response runs on them alone.
         running = broad.running_count(acc_pair)
-        _, b, tally, soft = jax.lax.while_loop(
+        _, b, tally, soft, moved = jax.lax.while_loop(
             lambda c: c[0] * epage < n_pair, functools.partial(apply_page, running),
-            (jnp.int32(0), b, tally, jnp.zeros((size,), b.x.dtype)))
-        return b, tally.replace(merges_soft=tally.merges_soft + jnp.sum(soft))
+            (jnp.int32(0), b, tally, jnp.zeros((size,), b.x.dtype), no_moved))
+        return b, tally.replace(merges_soft=tally.merges_soft + jnp.sum(soft)), moved
 
-    b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
-    return b, tally, pmin, owner, n_pair
+    no_moved = _no_moved(moved_m)
+
+    def none_on(args):
+        return (*args, no_moved)
+
+    b, tally, moved = jax.lax.cond(n_pair > 0, pairs_on, none_on, (b, tally))
+    return b, tally, pmin, owner, n_pair, moved
+
+
+def _no_moved(m):
+    """:func:`wall_set`'s bodies of a round without pair events (None: no set)."""
+    return None if m is None else jnp.zeros((2 * m,), jnp.int32)
 
 
 #: The accepted pair events of a paged round are responded to in pages of at most
@@ -343,13 +358,25 @@ def may_reach_wall(x, u, alpha, radius, tp, alive, box, dt):
 
 def wall_times(b: Bodies, rows, box, dt, page=None):
     """Every body's earliest wall event (:func:`jaxcoh.toi.wall_toi`): absolute time
-    and wall index.
+    and wall index (:func:`wall_times_of` without a known set)."""
+    if page is None:
+        return wall_times_of(b, rows, box, dt)
+    return wall_times_of(b, rows, box, dt, page)[0]
+
+
+def wall_times_of(b: Bodies, rows, box, dt, page=None, known=None):
+    """Every body's earliest wall event (:func:`jaxcoh.toi.wall_toi`): absolute time
+    and wall index; with ``page``, also the bodies it was computed for (below).
 
     With ``page`` (a step that is not differentiated, many bodies): while at most
     ``page`` bodies can reach a wall (:func:`may_reach_wall`), the times of impact are
     computed for those alone and the others get none (inf, wall 0), as
     ``wall_toi`` gives them; otherwise for every body. A gas in a large box has a
-    few such bodies among thousands."""
+    few such bodies among thousands. ``known``: (indices, count) of a set of bodies
+    that holds every body that can reach a wall (:func:`wall_set`; entries may
+    repeat); while its count is at most ``page``, the times are computed for it
+    instead of testing every body again. Returns (time, wall) and, with ``page``,
+    (indices, count) of the bodies computed for (count > ``page``: every body)."""
     def every(_):
         return toi.wall_toi(b.x, rows["u"], rows["alpha"], b.radius, b.tp, b.alive,
                             b.v_rest, box, dt)
@@ -357,9 +384,16 @@ def wall_times(b: Bodies, rows, box, dt, page=None):
     if page is None:
         return every(None)
     n = b.x.shape[0]
-    reach = may_reach_wall(b.x, rows["u"], rows["alpha"], b.radius, b.tp, b.alive, box,
-                           dt)
-    sel, count = broad.first_true(reach, page)
+
+    def fresh(_):
+        reach = may_reach_wall(b.x, rows["u"], rows["alpha"], b.radius, b.tp, b.alive,
+                               box, dt)
+        return broad.first_true(reach, page)
+
+    if known is None:
+        sel, count = fresh(None)
+    else:
+        sel, count = jax.lax.cond(known[1] <= page, lambda _: known, fresh, None)
 
     def few(_):
         valid = jnp.arange(page) < count
@@ -370,7 +404,29 @@ def wall_times(b: Bodies, rows, box, dt, page=None):
         return (jnp.full((n,), INF, t.dtype).at[to].set(t, mode="drop"),
                 jnp.zeros((n,), which.dtype).at[to].set(which, mode="drop"))
 
-    return jax.lax.cond(count <= page, few, every, None)
+    return jax.lax.cond(count <= page, few, every, None), (sel, count)
+
+
+def wall_set(known, moved, n_moved, page: int):
+    """The set of :func:`wall_times_of` for the next round: ``known`` (indices, count)
+    and the bodies of this round's accepted pair events, ``moved`` (their i sides,
+    then their j sides, ``m`` each; ``n_moved`` events). A body no event moved keeps
+    its path, so whether it can reach a wall is unchanged; a wall event moves a body
+    of the set alone. Entries past ``page`` are dropped: the count then exceeds
+    ``page`` and the next round tests every body again (``m`` >= ``page`` / 2, so
+    events that did not fit always make it exceed)."""
+    sel, count = known
+    m = moved.shape[0] // 2
+    q = jnp.arange(m, dtype=jnp.int32)
+    to = jnp.concatenate([count + q, count + n_moved + q])
+    ok = jnp.concatenate([q < n_moved, q < n_moved])
+    sel = sel.at[jnp.where(ok, to, page)].set(moved, mode="drop")
+    return sel, count + 2 * n_moved
+
+
+def _moved_half(page: int) -> int:
+    """How many accepted pair events' bodies :func:`wall_set` is handed."""
+    return (page + 1) // 2
 
 
 #: The rounds of a step that is not differentiated compute wall times of impact for
@@ -382,8 +438,10 @@ WALL_PAGE = 128
 
 def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs,
                     near, tally: Tally, with_pairs: bool, last=False, page=None,
-                    wall_page=None):
-    """One round; returns (bodies, tally, number of accepted events).
+                    wall_page=None, known=None):
+    """One round; returns (bodies, tally, number of accepted events) and, with
+    ``wall_page``, the set of bodies that can reach a wall in the next round
+    (:func:`wall_set`).
 
     ``near`` is (pairs, walls) in contact at the step start
     (:func:`jaxcoh.resting.persisting`): only those contacts can be resting.
@@ -391,19 +449,24 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
     the candidate buffer in pages of that many slots, up to the count
     (:func:`_paged_pairs`; not differentiable), or on the whole buffer (None).
     ``wall_page``: the wall times of impact on the bodies that can reach a wall
-    (:func:`wall_times`; not differentiable), or on every body (None).
+    (:func:`wall_times`; not differentiable), or on every body (None); ``known``:
+    the set of those bodies the round before handed on (None: test every body).
     """
     n = b.x.shape[0]
     dt = config.dt
     box = jnp.asarray(config.box, b.x.dtype)
     rows = path.rows(b)
-    t_wall, which = wall_times(b, rows, box, dt, wall_page)
+    m = None if wall_page is None else _moved_half(wall_page)
+    if wall_page is None:
+        t_wall, which = wall_times(b, rows, box, dt)
+    else:
+        (t_wall, which), known = wall_times_of(b, rows, box, dt, wall_page, known)
 
     def pairs_round(args):
         b, tally = args
         if page:
             return _paged_pairs(config, law, params, path, b, rows, t_wall, cand, ub,
-                                t_abs, near[0], tally, page)
+                                t_abs, near[0], tally, page, m)
         pi, pj = cand.i, cand.j
         ri, rj = take(rows, pi), take(rows, pj)
         t_pair = pair_times(config, path, b, ri, rj, cand, ub)
@@ -418,19 +481,23 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
             return b, tally.replace(merges_soft=tally.merges_soft + jnp.sum(soft))
 
         b, tally = jax.lax.cond(n_pair > 0, pairs_on, lambda args: args, (b, tally))
-        return b, tally, pmin, owner, n_pair
+        moved = None
+        if m is not None:
+            sel, _ = broad.first_true(acc_pair, m)
+            moved = jnp.concatenate([pi[sel], pj[sel]])
+        return b, tally, pmin, owner, n_pair, moved
 
     def walls_only(args):
         b, tally = args
         return (b, tally, jnp.full((n,), INF, b.x.dtype), jnp.full((n,), -1, jnp.int32),
-                jnp.zeros((), jnp.int32))
+                jnp.zeros((), jnp.int32), _no_moved(m))
 
     if isinstance(with_pairs, bool):
-        b, tally, pmin, owner, n_pair = (pairs_round if with_pairs else walls_only)(
-            (b, tally))
+        b, tally, pmin, owner, n_pair, moved = (
+            pairs_round if with_pairs else walls_only)((b, tally))
     else:  # traced: one loop body serves both kinds of round (run_rounds)
-        b, tally, pmin, owner, n_pair = jax.lax.cond(with_pairs, pairs_round,
-                                                     walls_only, (b, tally))
+        b, tally, pmin, owner, n_pair, moved = jax.lax.cond(with_pairs, pairs_round,
+                                                            walls_only, (b, tally))
     acc_wall = schedule.accept_walls(t_wall, pmin, owner)
     n_wall = _count(acc_wall)
 
@@ -443,7 +510,9 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
                             acc_wall, near[1], last, tally, wall_page)
 
     b, tally = jax.lax.cond(n_wall > 0, walls_on, lambda args: args, (b, tally))
-    return b, tally, n_pair + n_wall
+    if wall_page is None:
+        return b, tally, n_pair + n_wall
+    return b, tally, n_pair + n_wall, wall_set(known, moved, n_pair, wall_page)
 
 
 def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, near,
@@ -462,8 +531,8 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
     ``page``, ``wall_page``: see :func:`collision_round`."""
     n_pair_rounds, count = config.n_rounds, config.n_rounds + config.wall_rounds
     if count == 1:  # one round: nothing to skip, so no loop and no conditional
-        b, tally, _ = collision_round(config, law, wall_law, params, path, b, cand, ub,
-                                      t_abs, near, tally, True, True, page, wall_page)
+        b, tally = collision_round(config, law, wall_law, params, path, b, cand, ub,
+                                   t_abs, near, tally, True, True, page, wall_page)[:2]
         return b, tally
 
     # Each round is rematerialised in the reverse pass (tangents.remat_in_reverse;
@@ -480,26 +549,31 @@ def run_rounds(config, law, wall_law, params, path, b: Bodies, cand, ub, t_abs, 
     # demo, 300 steps, float64) and its cost unchanged (throughput.py, 2-D).
     static = None if config.wall_rounds else True  # None: both kinds (n_rounds >= 1)
 
+    # With ``wall_page``, the set of bodies that can reach a wall is carried from
+    # round to round (wall_set): a round tests every body only when the set the
+    # round before handed on has outgrown the page (the first round: always).
     @tangents.remat_in_reverse
-    def one_round(b, tally, params, cand, ub, t_abs, near, pairs, last):
-        b, tally, events = collision_round(config, law, wall_law, params, path, b,
-                                           cand, ub, t_abs, near, tally,
-                                           pairs if static is None else static, last,
-                                           page, wall_page)
-        return b, tally, events == 0
+    def one_round(b, tally, params, cand, ub, t_abs, near, pairs, last, known):
+        out = collision_round(config, law, wall_law, params, path, b, cand, ub, t_abs,
+                              near, tally, pairs if static is None else static, last,
+                              page, wall_page, known)
+        return out[0], out[1], out[2] == 0, out[3:]
 
     def body(i, carry):
-        b, tally, _ = carry
+        b, tally, _, known = carry
+        known = known[0] if known else None
         return one_round(b, tally, params, cand, ub, t_abs, near, i < n_pair_rounds,
-                         i == count - 1)
+                         i == count - 1, known)
 
     # Event times and the tallies depend on what the paths do, and every carry is
     # batched where the bodies or parameters are (jaxcoh.tangents: one trace, one
     # batching of the round).
     tp, tally = tangents.instantiate((b.tp, tally), (b.x, b.v))
-    carry = tangents.batch_like((b.replace(tp=tp), tally, jnp.asarray(False)),
+    known = () if wall_page is None else (
+        (jnp.zeros((wall_page,), jnp.int32), jnp.int32(wall_page + 1)),)
+    carry = tangents.batch_like((b.replace(tp=tp), tally, jnp.asarray(False), known),
                                 (b.x, b.v, params))
-    b, tally, _ = tangents.until(count, body, carry, lambda c: ~c[2], early)
+    b, tally, _, _ = tangents.until(count, body, carry, lambda c: ~c[2], early)
     return b, tally
 
 

@@ -730,6 +730,54 @@ def test_wall_times_of_the_bodies_that_can_reach_a_wall_are_every_bodys(near):
     np.testing.assert_array_equal(got_w, want_w)
 
 
+@pytest.mark.parametrize("wall_from", [1, None])
+def test_a_body_a_pair_event_sends_to_a_wall_meets_it_in_the_same_step(wall_from,
+                                                                      monkeypatch):
+    """Sphere A (r = 0.05 m) flies up at 1 m/s past sphere B at rest (no fluid,
+    gravity, cohesion or friction; e = 0.8, dt = 0.2 s) and strikes it obliquely;
+    B leaves towards the right wall, which it meets later in the same step. Neither
+    could reach a wall at the step start (A's x travel is 0, B is at rest), so with
+    the wall events worked on the bodies that can reach a wall (``wall_from`` = 1:
+    every body count; the set a page of 4, carried from round to round) B's wall
+    event is found only if the round after the pair event holds B: B must end with
+    the closed-form velocity (-e v_x, v_y), at the closed-form distance from the wall,
+    A with its own. With ``None`` (every body's wall times, as a step of fewer than
+    ``WALL_FROM`` bodies runs) the same closed forms."""
+    from jaxcoh import events
+
+    if wall_from is not None:
+        monkeypatch.setattr(events, "WALL_FROM", wall_from)
+        monkeypatch.setattr(events, "WALL_PAGE", 4)
+    r, e, dt, v = 0.05, 0.8, 0.2, 1.0
+    xa = np.array([0.8, 0.5])
+    d0 = (2 * r + 0.01) / np.sqrt(2.0)
+    xb = xa + d0
+    cfg = ballistic_config(box=(1.0, 2.0), dt=dt, capacity=2, merge=False)
+    p = no_fluid(gravity=False, restitution=e)
+    st = jc.init_state(cfg, p, np.stack([xa, xb]), np.full(2, r),
+                       velocity=np.array([[0.0, v], [0.0, 0.0]]))
+    lst = jc.allocate(cfg, st)
+    s, _, info = jax.jit(jc.make_step(cfg))(p, st, lst)
+    # Contact when |(d0, d0 - v t)| = 2r; the impulse along the normal n at contact,
+    # equal masses: B gets (1 + e) / 2 (v . n) n, A the rest.
+    t_star = (d0 - np.sqrt((2 * r) ** 2 - d0 ** 2)) / v
+    n = np.array([d0, d0 - v * t_star]) / (2 * r)
+    vb = 0.5 * (1 + e) * v * n[1] * n
+    va = np.array([0.0, v]) - vb
+    t_wall = t_star + (1.0 - r - xb[0]) / vb[0]
+    assert t_star < t_wall < dt
+    want_vb = np.array([-e * vb[0], vb[1]])
+    want_xb = np.array([1.0 - r + want_vb[0] * (dt - t_wall),
+                        xb[1] + vb[1] * (dt - t_star)])
+    want_xa = xa + np.array([0.0, v * t_star]) + va * (dt - t_star)
+    assert int(info.status) == 0
+    assert int(info.pair_collisions) == 1 and int(info.wall_collisions) == 1
+    np.testing.assert_allclose(np.asarray(s.velocity), np.stack([va, want_vb]),
+                               rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(s.position), np.stack([want_xa, want_xb]),
+                               rtol=1e-9)
+
+
 def test_step_end_touching_set_holds_every_contact_the_solvers_count():
     """The step-end touching set (``resting.end_slack``) holds every pair that
     ``resting.contacts`` counts as touching, for any resting-speed scale; and a fast
