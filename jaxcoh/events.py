@@ -193,16 +193,34 @@ _WALL_READS = _WALL_WRITES + ("radius", "mass", "v_rest")
 
 
 def _paged_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which, accept,
-                 near_wall, last, tally: Tally, page: int):
+                 near_wall, last, tally: Tally, page: int, known=None):
     """:func:`apply_walls` on the accepted wall events alone while at most ``page``
     bodies have one (gathered, responded to, scattered back); otherwise on every
-    body. The bodies without an event are left as they are either way."""
+    body. The bodies without an event are left as they are either way. ``known``:
+    the set the round's wall times were computed for (:func:`wall_times_of`); while
+    it fits the page, it holds every accepted event and is read instead of
+    compacting ``accept`` (its first entry of a body only)."""
     n = b.x.shape[0]
-    sel, count = broad.first_true(accept, page)
+    slot = jnp.arange(page)
+
+    def listed(_):
+        sel, count = broad.first_true(accept, page)
+        return sel, slot < count, count <= page
+
+    def carried(_):
+        sel, count = known
+        on = slot < count
+        again = jnp.any((sel[:, None] == sel[None, :]) & (slot[None, :] < slot[:, None])
+                        & on[None, :], axis=1)
+        return sel, on & ~again & accept[sel], jnp.asarray(True)
+
+    if known is None:
+        sel, valid, fits = listed(None)
+    else:
+        sel, valid, fits = jax.lax.cond(known[1] <= page, carried, listed, None)
 
     def few(args):
         b, tally = args
-        valid = jnp.arange(page) < count
         sub = b.replace(**{k: getattr(b, k)[sel] for k in _WALL_READS})
         sub_tally = tally.replace(cohesive=jnp.zeros((page,), tally.cohesive.dtype))
         sub, sub_tally = apply_walls(config, wall_law, params, path, sub, take(rows, sel),
@@ -219,7 +237,7 @@ def _paged_walls(config, wall_law, params, path, b: Bodies, rows, t_wall, which,
         return apply_walls(config, wall_law, params, path, b, rows, t_wall, which,
                            accept, near_wall, last, tally)
 
-    return jax.lax.cond(count <= page, few, every, (b, tally))
+    return jax.lax.cond(fits, few, every, (b, tally))
 
 
 def pair_times(config, path, b: Bodies, ri, rj, cand, ub):
@@ -507,7 +525,7 @@ def collision_round(config, law, wall_law, params, path, b: Bodies, cand, ub, t_
             return apply_walls(config, wall_law, params, path, b, rows, t_wall, which,
                                acc_wall, near[1], last, tally)
         return _paged_walls(config, wall_law, params, path, b, rows, t_wall, which,
-                            acc_wall, near[1], last, tally, wall_page)
+                            acc_wall, near[1], last, tally, wall_page, known)
 
     b, tally = jax.lax.cond(n_wall > 0, walls_on, lambda args: args, (b, tally))
     if wall_page is None:

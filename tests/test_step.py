@@ -731,18 +731,22 @@ def test_wall_times_of_the_bodies_that_can_reach_a_wall_are_every_bodys(near):
 
 
 @pytest.mark.parametrize("wall_from", [1, None])
-def test_a_body_a_pair_event_sends_to_a_wall_meets_it_in_the_same_step(wall_from,
+@pytest.mark.parametrize("ub", [0.0, 0.2])
+def test_a_body_a_pair_event_sends_to_a_wall_meets_it_in_the_same_step(wall_from, ub,
                                                                       monkeypatch):
-    """Sphere A (r = 0.05 m) flies up at 1 m/s past sphere B at rest (no fluid,
-    gravity, cohesion or friction; e = 0.8, dt = 0.2 s) and strikes it obliquely;
-    B leaves towards the right wall, which it meets later in the same step. Neither
-    could reach a wall at the step start (A's x travel is 0, B is at rest), so with
-    the wall events worked on the bodies that can reach a wall (``wall_from`` = 1:
-    every body count; the set a page of 4, carried from round to round) B's wall
-    event is found only if the round after the pair event holds B: B must end with
-    the closed-form velocity (-e v_x, v_y), at the closed-form distance from the wall,
-    A with its own. With ``None`` (every body's wall times, as a step of fewer than
-    ``WALL_FROM`` bodies runs) the same closed forms."""
+    """Sphere A (r = 0.05 m) flies up at 1 m/s past sphere B (at rest, or moving
+    right at 0.2 m/s) and strikes it obliquely (no fluid, gravity, cohesion or
+    friction; e = 0.8, dt = 0.2 s); B leaves towards the right wall, which it meets
+    later in the same step. At rest, B could not reach a wall at the step start (nor
+    could A: its x travel is 0); at 0.2 m/s it could (it is 0.072 m from the wall),
+    and its pair event lists it a second time. With the wall events worked on the
+    bodies that can reach a wall (``wall_from`` = 1: every body count; the set a page
+    of 4, carried from round to round), B's wall event is found only if the round
+    after the pair event holds B, and counted once only if B is responded to once:
+    B must end with the closed-form velocity (-e v_x, v_y) at the closed-form
+    distance from the wall, A with its own, one wall collision and the wall's
+    impulse m (1 + e) v_x. With ``None`` (every body's wall times, as a step of fewer
+    than ``WALL_FROM`` bodies runs) the same closed forms."""
     from jaxcoh import events
 
     if wall_from is not None:
@@ -750,32 +754,39 @@ def test_a_body_a_pair_event_sends_to_a_wall_meets_it_in_the_same_step(wall_from
         monkeypatch.setattr(events, "WALL_PAGE", 4)
     r, e, dt, v = 0.05, 0.8, 0.2, 1.0
     xa = np.array([0.8, 0.5])
-    d0 = (2 * r + 0.01) / np.sqrt(2.0)
-    xb = xa + d0
+    xb = xa + (2 * r + 0.01) / np.sqrt(2.0)
+    va, vb = np.array([0.0, v]), np.array([ub, 0.0])
     cfg = ballistic_config(box=(1.0, 2.0), dt=dt, capacity=2, merge=False)
     p = no_fluid(gravity=False, restitution=e)
     st = jc.init_state(cfg, p, np.stack([xa, xb]), np.full(2, r),
-                       velocity=np.array([[0.0, v], [0.0, 0.0]]))
+                       velocity=np.stack([va, vb]))
     lst = jc.allocate(cfg, st)
     s, _, info = jax.jit(jc.make_step(cfg))(p, st, lst)
-    # Contact when |(d0, d0 - v t)| = 2r; the impulse along the normal n at contact,
-    # equal masses: B gets (1 + e) / 2 (v . n) n, A the rest.
-    t_star = (d0 - np.sqrt((2 * r) ** 2 - d0 ** 2)) / v
-    n = np.array([d0, d0 - v * t_star]) / (2 * r)
-    vb = 0.5 * (1 + e) * v * n[1] * n
-    va = np.array([0.0, v]) - vb
-    t_wall = t_star + (1.0 - r - xb[0]) / vb[0]
-    assert t_star < t_wall < dt
-    want_vb = np.array([-e * vb[0], vb[1]])
+    # Contact when |d + (vb - va) t| = 2r, d = xb - xa; the normal impulse of equal
+    # masses: each gets (1 + e) / 2 of the normal relative velocity.
+    d, w = xb - xa, vb - va
+    qa, qb, qc = w @ w, 2 * d @ w, d @ d - (2 * r) ** 2
+    t_star = (-qb - np.sqrt(qb * qb - 4 * qa * qc)) / (2 * qa)
+    n = (d + w * t_star) / (2 * r)
+    kick = 0.5 * (1 + e) * ((va - vb) @ n) * n
+    va1, vb1 = va - kick, vb + kick
+    xb1 = xb + vb * t_star
+    t_wall = t_star + (1.0 - r - xb1[0]) / vb1[0]
+    gap = 1.0 - r - xb[0]  # B's from the right wall: within twice its travel iff moving
+    assert t_star < t_wall < dt and ub * dt < gap and (gap <= 2 * ub * dt) == (ub > 0)
+    want_vb = np.array([-e * vb1[0], vb1[1]])
     want_xb = np.array([1.0 - r + want_vb[0] * (dt - t_wall),
-                        xb[1] + vb[1] * (dt - t_star)])
-    want_xa = xa + np.array([0.0, v * t_star]) + va * (dt - t_star)
+                        xb1[1] + vb1[1] * (dt - t_star)])
+    want_xa = xa + va * t_star + va1 * (dt - t_star)
     assert int(info.status) == 0
     assert int(info.pair_collisions) == 1 and int(info.wall_collisions) == 1
-    np.testing.assert_allclose(np.asarray(s.velocity), np.stack([va, want_vb]),
+    np.testing.assert_allclose(np.asarray(s.velocity), np.stack([va1, want_vb]),
                                rtol=1e-9, atol=1e-12)
     np.testing.assert_allclose(np.asarray(s.position), np.stack([want_xa, want_xb]),
                                rtol=1e-9)
+    mass = float(st.mass[1])
+    np.testing.assert_allclose(np.asarray(info.wall_impulse),
+                               [-mass * (1 + e) * vb1[0], 0.0], rtol=1e-9, atol=1e-15)
 
 
 def test_step_end_touching_set_holds_every_contact_the_solvers_count():
