@@ -22,6 +22,7 @@ import math
 import jax
 import jax.numpy as jnp
 
+from jaxcoh import tangents
 from jaxcoh.config import Config
 from jaxcoh.params import Params
 
@@ -79,9 +80,30 @@ def flight_terms(lam, s):
 
 
 def fly(x, v, lam, a, s):
-    """Exact free flight over time s: returns (x(s), v(s)). Shapes (..., dim)."""
+    """Exact free flight over time s: returns (x(s), v(s)). Shapes (..., dim); lam
+    and s (...).
+
+    A program that is not differentiated computes it component by component
+    (the same arithmetic: bit-identical): XLA:CPU's loops over an (n, dim) array
+    with a per-body factor broadcast along its short minor axis cost twice as much
+    (2-D, 1e4 bodies, float32, alone: 74 -> 33 us; the step 0.96 of its cost,
+    benchmarks/README.md). Differentiated, the broadcast form
+    (:func:`jaxcoh.tangents.forward_only`): the derivative programs stay as they
+    were."""
+    return tangents.forward_only(_fly_by_component, _fly_broadcast)(x, v, lam, a, s)
+
+
+def _fly_broadcast(x, v, lam, a, s):
     phi1, phi2, decay = (t[..., None] for t in flight_terms(lam, s))
     return x + v * phi1 + a * phi2, v * decay + a * phi1
+
+
+def _fly_by_component(x, v, lam, a, s):
+    phi1, phi2, decay = flight_terms(lam, s)
+    dim = x.shape[-1]
+    xs = [x[..., k] + v[..., k] * phi1 + a[..., k] * phi2 for k in range(dim)]
+    vs = [v[..., k] * decay + a[..., k] * phi1 for k in range(dim)]
+    return jnp.stack(xs, axis=-1), jnp.stack(vs, axis=-1)
 
 
 def path_curvature(v, lam, a, s):

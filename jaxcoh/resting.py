@@ -21,6 +21,8 @@ bodies settles in k sweeps. Sweeps stop early once nothing is left to do.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -312,14 +314,23 @@ def _pair_friction(f, x, v, w, radius, mass, pairs, on, count):
     return dv, dw
 
 
-def _skipped_forwards(fn, idle):
+def _skipped_forwards(fn, idle, fast=None):
     """``fn(on, *args)``, except that a program that is not differentiated gives
     ``idle(on, *args)`` (the same values, without the work) when the scalar ``on`` is
-    False. A derivative program always runs ``fn`` (:func:`jaxcoh.tangents.forward_only`):
-    a conditional there would change how XLA rounds it."""
+    False, else ``fast(on, *args)`` (the same values; default ``fn``). A derivative
+    program always runs ``fn`` (:func:`jaxcoh.tangents.forward_only`): a conditional
+    there would change how XLA rounds it."""
     def gated(on, *args):
-        return jax.lax.cond(on, fn, idle, on, *args)
+        return jax.lax.cond(on, fast or fn, idle, on, *args)
     return tangents.forward_only(gated, fn)
+
+
+def _by_component(fn, x, *args):
+    """``fn(x[:, k], k, *args)`` stacked over the components k of ``x`` (n, dim):
+    forwards, XLA:CPU's loops over an (n, dim) array with per-body values broadcast
+    along its short minor axis cost about twice as much as over its columns
+    (:func:`jaxcoh.fluid.fly`)."""
+    return jnp.stack([fn(x[:, k], k, *args) for k in range(x.shape[-1])], axis=-1)
 
 
 def _no_wall_friction(_, f, v, w, *rest):
@@ -384,15 +395,36 @@ def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
 def overlaps(x, radius, alive, pairs, box):
     """(number beyond tolerance is counted by the caller) relative overlaps of the
     pairs (of r_i + r_j) and of the walls (of r)."""
-    pi, pj = pairs.i, pairs.j
-    ok = pairs.valid & alive[pi] & alive[pj]
-    _, dist = _normals(x, pi, pj)
-    reach = radius[pi] + radius[pj]
-    rel_pair = jnp.where(ok, reach - dist, 0.0) / reach
+    rel_pair = None
+    if pairs is not None:  # None: the walls' alone
+        pi, pj = pairs.i, pairs.j
+        ok = pairs.valid & alive[pi] & alive[pj]
+        _, dist = _normals(x, pi, pj)
+        reach = radius[pi] + radius[pj]
+        rel_pair = jnp.where(ok, reach - dist, 0.0) / reach
     r = radius[:, None]
     wall = jnp.maximum(jnp.maximum(r - x, x + r - box), 0.0)
     rel_wall = jnp.where(alive[:, None], wall, 0.0) / r
     return rel_pair, rel_wall
+
+
+def _wall_stats(rel_wall, tol):
+    """(number of wall overlaps beyond ``tol``, the largest one, >= 0) of
+    :func:`overlaps`' relative wall overlaps."""
+    return jnp.sum(rel_wall > tol, dtype=jnp.int32), jnp.max(rel_wall, initial=0.0)
+
+
+def _wall_stats_of(x, radius, alive, box, tol):
+    return _wall_stats(overlaps(x, radius, alive, None, box)[1], tol)
+
+
+def _wall_stats_by_component(x, radius, alive, box, tol):
+    """:func:`_wall_stats_of` from each component's column (the same values)."""
+    stats = [_wall_stats(jnp.where(alive, jnp.maximum(jnp.maximum(
+        radius - x[:, k], x[:, k] + radius - box[k]), 0.0), 0.0) / radius, tol)
+        for k in range(x.shape[-1])]
+    return (sum(c for c, _ in stats),
+            functools.reduce(jnp.maximum, [m for _, m in stats]))
 
 
 def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
@@ -404,10 +436,11 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     immovable). Returns (x, number of overlaps beyond tol before the projection, the
     largest relative overlap).
     """
-    rel_pair, rel_wall = overlaps(x, radius, alive, pairs, box)
-    n_over = (jnp.sum(rel_pair > tol, dtype=jnp.int32)
-              + jnp.sum(rel_wall > tol, dtype=jnp.int32))
-    max_wall = jnp.max(rel_wall, initial=0.0)
+    rel_pair, _ = overlaps(x, radius, alive, pairs, box)
+    # The walls' part from each component's column forwards (the same values).
+    n_wall, max_wall = tangents.forward_only(_wall_stats_by_component, _wall_stats_of)(
+        x, radius, alive, box, tol)
+    n_over = jnp.sum(rel_pair > tol, dtype=jnp.int32) + n_wall
     max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), max_wall)
 
     def solve(early):
@@ -420,7 +453,7 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     # A program that is not differentiated skips the clamp when no sweep ran and
     # every centre is at least r from every wall already (it changes nothing then;
     # a pass over every body and component, 2-D N = 1e4: ~45 us a step).
-    x = _skipped_forwards(_wall_clamp, lambda on, x, *_: x)(
+    x = _skipped_forwards(_wall_clamp, lambda on, x, *_: x, _wall_clamp_by_component)(
         (n_over > 0) | (max_wall > 0), x, radius, alive, box)
     return x, n_over, max_over
 
@@ -428,6 +461,14 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
 def _wall_clamp(_, x, radius, alive, box):
     lo = jnp.minimum(radius[:, None], 0.5 * box)
     return jnp.where(alive[:, None], jnp.clip(x, lo, box - lo), x)
+
+
+def _wall_clamp_by_component(_, x, radius, alive, box):
+    """:func:`_wall_clamp` column by column (the same values)."""
+    def clamp(xk, k):
+        lo = jnp.minimum(radius, 0.5 * box[k])
+        return jnp.where(alive, jnp.clip(xk, lo, box[k] - lo), xk)
+    return _by_component(clamp, x)
 
 
 def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early: bool):
@@ -443,6 +484,13 @@ def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early:
         fix = alive[:, None] & ((x < r * (1.0 - tol)) | (x > box - r * (1.0 - tol)))
         return jnp.where(fix, inside, x)
 
+    def clamp_by_component(x):  # the same values, column by column
+        def one(xk, k):
+            fix = alive & ((xk < radius * (1.0 - tol))
+                           | (xk > box[k] - radius * (1.0 - tol)))
+            return jnp.where(fix, jnp.clip(xk, radius, box[k] - radius), xk)
+        return _by_component(one, x)
+
     def sweep(carry):
         x, _ = carry
         n, dist = _normals(x, pi, pj)
@@ -451,7 +499,8 @@ def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early:
         push = jnp.where(over > tol * reach, over, 0.0)
         x = x.at[both].add(jnp.concatenate([-(push * wi)[:, None] * n,
                                             (push * (1.0 - wi))[:, None] * n]))
-        return clamp(x), jnp.any(push > 0)
+        # early: a program that is not differentiated (project)
+        return (clamp_by_component if early else clamp)(x), jnp.any(push > 0)
 
     carry = tangents.batch_like((x, jnp.asarray(True)), (x, radius))
     return tangents.until(sweeps, lambda _, c: _remat(sweep)(c), carry, lambda c: c[1],

@@ -402,6 +402,40 @@ def _sn_terminal(d, rho_p=4230.0, mu=1.81e-5, rho_f=1.2):
     return v
 
 
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_flight_forwards_equals_the_differentiated_flight(dim, dtype):
+    """fluid.fly as a program that is not differentiated computes it (column by
+    column) and as a differentiated one does (the per-body factors broadcast: the
+    primal of a jvp) give the same values bit for bit, drag on and off (lam = 0),
+    flight times from 0 to 1e3 / lam; and both are the closed form x + v phi1 +
+    a phi2, v e^{-lam s} + a phi1 (phi1 = (1 - e^{-lam s}) / lam, phi2 = (s - phi1) /
+    lam; s and s^2 / 2 at lam = 0) to rounding."""
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 needs jax_enable_x64")
+    rng = np.random.default_rng(3)
+    n = 64
+    x, v, a = (rng.normal(0, 1, (n, dim)) for _ in range(3))
+    lam = np.where(np.arange(n) % 4 == 0, 0.0, 10.0 ** rng.uniform(-2, 5, n))
+    s = np.where(np.arange(n) % 5 == 0, 0.0, 10.0 ** rng.uniform(-6, -1, n))
+    args = [jnp.asarray(t, dtype) for t in (x, v, lam, a, s)]
+    fwd = jax.jit(fluid.fly)(*args)
+    prim, _ = jax.jit(lambda *z: jax.jvp(fluid.fly, z, tuple(jnp.ones_like(t) for t in z)))(
+        *args)
+    for got, want in zip(fwd, prim, strict=True):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
+    c = lam * s
+    phi1 = np.where(c > 0, -np.expm1(-c) / np.where(lam > 0, lam, 1.0), s)
+    phi2 = np.where(c > 0, (s - phi1) / np.where(lam > 0, lam, 1.0), 0.5 * s * s)
+    big = c > 1e-2  # (s - phi1) / lam cancels below: compare the exact form there
+    want_x = x + v * phi1[:, None] + a * phi2[:, None]
+    want_v = v * np.exp(-c)[:, None] + a * phi1[:, None]
+    rtol = 1e-5 if dtype == jnp.float32 else 1e-12
+    np.testing.assert_allclose(np.asarray(fwd[1]), want_v, rtol=rtol, atol=rtol)
+    np.testing.assert_allclose(np.asarray(fwd[0])[big | (c == 0)],
+                               want_x[big | (c == 0)], rtol=rtol, atol=rtol)
+
+
 @pytest.mark.parametrize("d, table", [(100e-6, 0.85279), (1e-3, 9.4307), (20e-3, 45.77)])
 def test_schiller_naumann_terminal_velocity(d, table):
     """The drag law balances the buoyant weight exactly at the terminal speed."""

@@ -87,7 +87,8 @@ def test_projection_puts_every_centre_at_least_r_from_the_walls(dtype):
     """resting.project at the walls: a centre within the overlap tolerance of a wall
     (not counted as an overlap) and one beyond it (counted) both end exactly r from
     it; a free body and a dead slot inside a wall are left as they are, bit for
-    bit; with no wall overlap at all nothing moves."""
+    bit; with no wall overlap at all nothing moves; the differentiated program gives
+    the same values."""
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         pytest.skip("float64 needs jax_enable_x64")
     r, tol = 0.1, 1e-3
@@ -118,6 +119,15 @@ def test_projection_puts_every_centre_at_least_r_from_the_walls(dtype):
     xq, n_over, max_over = project(free)
     np.testing.assert_array_equal(np.asarray(xq), np.asarray(free))
     assert int(n_over) == 0 and float(max_over) == 0.0
+    # The step's program (the walls' overlaps and clamps column by column, the
+    # clamp skipped when nothing needs it) and the differentiated one (broadcast,
+    # always: the primal of a jvp) give the same values, bit for bit.
+    differentiated = jax.jit(lambda x: jax.jvp(
+        lambda y: resting.project(y, radius, mass, alive, no_pairs, tol, box, 8),
+        (x,), (jnp.ones_like(x),))[0])
+    for case in (x, band, free):
+        for got, want in zip(project(case), differentiated(case), strict=True):
+            np.testing.assert_array_equal(np.asarray(got), np.asarray(want))
 
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
