@@ -83,14 +83,29 @@ def fly(x, v, lam, a, s):
     """Exact free flight over time s: returns (x(s), v(s)). Shapes (..., dim); lam
     and s (...).
 
-    A program that is not differentiated computes it component by component
-    (the same arithmetic: bit-identical): XLA:CPU's loops over an (n, dim) array
-    with a per-body factor broadcast along its short minor axis cost twice as much
-    (2-D, 1e4 bodies, float32, alone: 74 -> 33 us; the step 0.96 of its cost,
-    benchmarks/README.md). Differentiated, the broadcast form
+    A program that is not differentiated computes it component by component from
+    :data:`COLUMNS_FROM` bodies (the same arithmetic: bit-identical): XLA:CPU's loops
+    over an (n, dim) array with a per-body factor broadcast along its short minor
+    axis cost twice as much (2-D, 1e4 bodies, float32, alone: 74 -> 33 us;
+    benchmarks/README.md). Differentiated, or fewer bodies, the broadcast form
     (:func:`jaxcoh.tangents.forward_only`): the derivative programs stay as they
-    were."""
+    were, and a small step's compile too."""
+    if not by_columns(x):
+        return _fly_broadcast(x, v, lam, a, s)
     return tangents.forward_only(_fly_by_component, _fly_broadcast)(x, v, lam, a, s)
+
+
+#: From this many bodies, a program that is not differentiated computes per-body
+#: updates of (n, dim) arrays column by column (:func:`fly`,
+#: :func:`jaxcoh.resting.project`); below it the extra operations cost more compile
+#: than they save (the default step of 64 bodies: 3.7-4.2 -> 4.3-4.5 s).
+COLUMNS_FROM = 1024
+
+
+def by_columns(x) -> bool:
+    """Whether a program that is not differentiated works on ``x`` (..., dim) column
+    by column (:data:`COLUMNS_FROM`)."""
+    return math.prod(x.shape[:-1]) >= COLUMNS_FROM
 
 
 def _fly_broadcast(x, v, lam, a, s):

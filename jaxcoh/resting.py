@@ -26,7 +26,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from jaxcoh import broad, contact, tangents
+from jaxcoh import broad, contact, fluid, tangents
 
 #: Contacts within this fraction of r_i + r_j (of r at a wall) count as touching for
 #: the resting decision: only a contact that persists from the step start (or one the
@@ -437,14 +437,17 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     largest relative overlap).
     """
     rel_pair, _ = overlaps(x, radius, alive, pairs, box)
-    # The walls' part from each component's column forwards (the same values).
-    n_wall, max_wall = tangents.forward_only(_wall_stats_by_component, _wall_stats_of)(
-        x, radius, alive, box, tol)
+    # The walls' part from each component's column forwards, from
+    # fluid.COLUMNS_FROM bodies (the same values).
+    columns = fluid.by_columns(x)
+    n_wall, max_wall = (tangents.forward_only(_wall_stats_by_component, _wall_stats_of)
+                        if columns else _wall_stats_of)(x, radius, alive, box, tol)
     n_over = jnp.sum(rel_pair > tol, dtype=jnp.int32) + n_wall
     max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), max_wall)
 
     def solve(early):
-        return lambda *a: _project_sweeps(*a, tol=tol, sweeps=sweeps, early=early)
+        return lambda *a: _project_sweeps(*a, tol=tol, sweeps=sweeps, early=early,
+                                          columns=early and columns)
 
     # The sweeps stop once one moves nothing (forwards the loop ends there).
     x = jax.lax.cond(n_over > 0, tangents.forward_only(solve(True), solve(False)),
@@ -453,7 +456,8 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     # A program that is not differentiated skips the clamp when no sweep ran and
     # every centre is at least r from every wall already (it changes nothing then;
     # a pass over every body and component, 2-D N = 1e4: ~45 us a step).
-    x = _skipped_forwards(_wall_clamp, lambda on, x, *_: x, _wall_clamp_by_component)(
+    x = _skipped_forwards(_wall_clamp, lambda on, x, *_: x,
+                          _wall_clamp_by_component if columns else None)(
         (n_over > 0) | (max_wall > 0), x, radius, alive, box)
     return x, n_over, max_over
 
@@ -471,8 +475,11 @@ def _wall_clamp_by_component(_, x, radius, alive, box):
     return _by_component(clamp, x)
 
 
-def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early: bool):
-    """:func:`project`'s Jacobi sweeps (up to ``sweeps``, until one moves nothing)."""
+def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early: bool,
+                    columns: bool = False):
+    """:func:`project`'s Jacobi sweeps (up to ``sweeps``, until one moves nothing;
+    ``early``: stop there, forwards only); ``columns``: clamp column by column (the
+    same values; forwards only)."""
     pi, pj = pairs.i, pairs.j
     ok = pairs.valid & alive[pi] & alive[pj]
     r = radius[:, None]
@@ -499,8 +506,7 @@ def _project_sweeps(x, radius, mass, alive, pairs, box, tol, sweeps: int, early:
         push = jnp.where(over > tol * reach, over, 0.0)
         x = x.at[both].add(jnp.concatenate([-(push * wi)[:, None] * n,
                                             (push * (1.0 - wi))[:, None] * n]))
-        # early: a program that is not differentiated (project)
-        return (clamp_by_component if early else clamp)(x), jnp.any(push > 0)
+        return (clamp_by_component if columns else clamp)(x), jnp.any(push > 0)
 
     carry = tangents.batch_like((x, jnp.asarray(True)), (x, radius))
     return tangents.until(sweeps, lambda _, c: _remat(sweep)(c), carry, lambda c: c[1],

@@ -402,24 +402,26 @@ def _sn_terminal(d, rho_p=4230.0, mu=1.81e-5, rho_f=1.2):
     return v
 
 
+@pytest.mark.parametrize("n", [64, 1024])
 @pytest.mark.parametrize("dim", [2, 3])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_flight_forwards_equals_the_differentiated_flight(dim, dtype):
+def test_flight_forwards_equals_the_differentiated_flight(dim, dtype, n):
     """fluid.fly as a program that is not differentiated computes it (column by
-    column) and as a differentiated one does (the per-body factors broadcast: the
-    primal of a jvp) give the same values bit for bit, drag on and off (lam = 0),
+    column from fluid.COLUMNS_FROM bodies, n = 1024) and as a differentiated one
+    does (the per-body factors broadcast: the primal of a jvp) give the same values
+    bit for bit, drag on and off (lam = 0),
     flight times from 0 to 1e3 / lam; and both are the closed form x + v phi1 +
     a phi2, v e^{-lam s} + a phi1 (phi1 = (1 - e^{-lam s}) / lam, phi2 = (s - phi1) /
     lam; s and s^2 / 2 at lam = 0) to rounding."""
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         pytest.skip("float64 needs jax_enable_x64")
+    assert fluid.by_columns(np.zeros((n, dim))) == (n >= fluid.COLUMNS_FROM)
     rng = np.random.default_rng(3)
-    n = 64
     x, v, a = (rng.normal(0, 1, (n, dim)) for _ in range(3))
     lam = np.where(np.arange(n) % 4 == 0, 0.0, 10.0 ** rng.uniform(-2, 5, n))
     s = np.where(np.arange(n) % 5 == 0, 0.0, 10.0 ** rng.uniform(-6, -1, n))
     args = [jnp.asarray(t, dtype) for t in (x, v, lam, a, s)]
-    fwd = jax.jit(fluid.fly)(*args)
+    fwd = jax.jit(lambda *z: fluid.fly(*z))(*args)
     prim, _ = jax.jit(lambda *z: jax.jvp(fluid.fly, z, tuple(jnp.ones_like(t) for t in z)))(
         *args)
     for got, want in zip(fwd, prim, strict=True):

@@ -82,15 +82,22 @@ def test_free_pair_stops_plastically_with_momentum_kept(dtype):
     np.testing.assert_allclose(np.asarray(pair_fn), [1.5], rtol=1e-6)
 
 
+@pytest.mark.parametrize("columns_from", [None, 1])
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
-def test_projection_puts_every_centre_at_least_r_from_the_walls(dtype):
+def test_projection_puts_every_centre_at_least_r_from_the_walls(dtype, columns_from,
+                                                                monkeypatch):
     """resting.project at the walls: a centre within the overlap tolerance of a wall
     (not counted as an overlap) and one beyond it (counted) both end exactly r from
     it; a free body and a dead slot inside a wall are left as they are, bit for
     bit; with no wall overlap at all nothing moves; the differentiated program gives
-    the same values."""
+    the same values. ``columns_from`` 1: the step's program works on the walls column
+    by column (as from fluid.COLUMNS_FROM bodies)."""
     if dtype == jnp.float64 and not jax.config.jax_enable_x64:
         pytest.skip("float64 needs jax_enable_x64")
+    from jaxcoh import fluid
+
+    if columns_from is not None:
+        monkeypatch.setattr(fluid, "COLUMNS_FROM", columns_from)
     r, tol = 0.1, 1e-3
     box = jnp.asarray([1.0, 1.0], dtype)
     radius = jnp.full((4,), r, dtype)
