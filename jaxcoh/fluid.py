@@ -97,8 +97,8 @@ def fly(x, v, lam, a, s):
 
 #: From this many bodies, a program that is not differentiated computes per-body
 #: updates of (n, dim) arrays column by column (:func:`fly`,
-#: :func:`jaxcoh.resting.project`); below it the extra operations cost more compile
-#: than they save (the default step of 64 bodies: 3.7-4.2 -> 4.3-4.5 s).
+#: :func:`jaxcoh.resting.project`); below it the extra operations cost compile and
+#: save nothing (compile.py's 64-body step, one interleaved run: 3.7-4.2 -> 4.3-4.5 s).
 COLUMNS_FROM = 1024
 
 
