@@ -11,11 +11,12 @@ Brownian-bridge contacts). No other phase asks ``config.brownian``.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
 
-from jaxcoh import contact, fluid
+from jaxcoh import contact, fluid, tangents
 from jaxcoh.params import BOLTZMANN
 
 
@@ -55,6 +56,60 @@ class Bodies:
 def take(tree, idx):
     """Rows ``idx`` of every per-slot array of a pytree."""
     return jax.tree.map(lambda a: a[idx], tree)
+
+
+def started(alive, v, lam, acc):
+    """The step start of the flight: (v, lam, acc) of the live bodies (zero in a dead
+    slot) and |acc - lam v| (no gradient), the pressing acceleration the resting-speed
+    scale reads. Forwards, column by column from :data:`jaxcoh.fluid.COLUMNS_FROM`
+    bodies (the same values; :func:`jaxcoh.fluid.fly`)."""
+    if not fluid.by_columns(v):
+        return _started(alive, v, lam, acc)
+    return tangents.forward_only(_started_by_columns, _started)(alive, v, lam, acc)
+
+
+def _started(alive, v, lam, acc):
+    v0 = jnp.where(alive[:, None], v, 0.0)
+    lam = jnp.where(alive, lam, 0.0)
+    acc = jnp.where(alive[:, None], acc, 0.0)
+    return v0, lam, acc, contact.safe_norm(jax.lax.stop_gradient(acc - lam[:, None] * v0))
+
+
+def _started_by_columns(alive, v, lam, acc):
+    dim = v.shape[-1]
+    lam = jnp.where(alive, lam, 0.0)
+    vs = [jnp.where(alive, v[:, k], 0.0) for k in range(dim)]
+    accs = [jnp.where(alive, acc[:, k], 0.0) for k in range(dim)]
+    # The norm as _started takes it (a sum of the squares in another order rounds
+    # differently in 3-D).
+    push = jnp.stack([accs[k] - lam * vs[k] for k in range(dim)], axis=-1)
+    press = contact.safe_norm(jax.lax.stop_gradient(push))
+    return jnp.stack(vs, axis=-1), lam, jnp.stack(accs, axis=-1), press
+
+
+def landed(alive, x0, xf, vf, box):
+    """The step end of the flight: (x, v) of the live bodies (a dead slot keeps
+    ``x0`` and gets v = 0) and whether a live one is outside the box. Forwards,
+    column by column from :data:`jaxcoh.fluid.COLUMNS_FROM` bodies (the same
+    values; :func:`jaxcoh.fluid.fly`)."""
+    if not fluid.by_columns(xf):
+        return _landed(alive, x0, xf, vf, box)
+    return tangents.forward_only(_landed_by_columns, _landed)(alive, x0, xf, vf, box)
+
+
+def _landed(alive, x0, xf, vf, box):
+    a = alive[:, None]
+    xf, vf = jnp.where(a, xf, x0), jnp.where(a, vf, 0.0)
+    return xf, vf, jnp.any(a & ((xf < 0) | (xf > box)))
+
+
+def _landed_by_columns(alive, x0, xf, vf, box):
+    dim = xf.shape[-1]
+    xs = [jnp.where(alive, xf[:, k], x0[:, k]) for k in range(dim)]
+    vs = [jnp.where(alive, vf[:, k], 0.0) for k in range(dim)]
+    out = [jnp.any(alive & ((xs[k] < 0) | (xs[k] > box[k]))) for k in range(dim)]
+    return (jnp.stack(xs, axis=-1), jnp.stack(vs, axis=-1),
+            functools.reduce(jnp.logical_or, out))
 
 
 @dataclasses.dataclass(frozen=True)

@@ -116,16 +116,13 @@ def _start(config: Config, path, params: Params, state: ParticleState):
     """Bodies at the step start: fluid coefficients, resting-speed scale, draws."""
     alive = state.alive
     x0 = state.position
-    v0 = jnp.where(alive[:, None], state.velocity, 0.0)
     lam, acc = fluid.coefficients(config, params, x0, state.velocity, state.radius,
                                   state.mass, state.time)
-    lam = jnp.where(alive, lam, 0.0)
-    acc = jnp.where(alive[:, None], acc, 0.0)
+    v0, lam, acc, press = flight_mod.started(alive, state.velocity, lam, acc)
     b = flight_mod.Bodies(
         x=x0, v=v0, w=state.spin, tp=jnp.zeros_like(state.radius), lam=lam, acc=acc,
         radius=state.radius, mass=state.mass, alive=alive, n_primary=state.n_primary,
-        v_rest=config.rest_factor * config.dt * contact.safe_norm(
-            jax.lax.stop_gradient(acc - lam[:, None] * v0)),
+        v_rest=config.rest_factor * config.dt * press,
     )
     u = fluid.fluid_velocity(config, params, x0, state.time) if config.brownian else None
     return path.start(params, b, state.key, u)
@@ -207,10 +204,7 @@ def make_step(config: Config):
 
         # Flight to the step end; projection, resting contacts and friction there.
         with jax.named_scope("flight"):
-            xf, vf = path.finish(b)
-            xf = jnp.where(b.alive[:, None], xf, b.x)
-            vf = jnp.where(b.alive[:, None], vf, 0.0)
-            outside = b.alive[:, None] & ((xf < 0) | (xf > bx))
+            xf, vf, outside = flight_mod.landed(b.alive, b.x, *path.finish(b), bx)
             end_set = broad.touching(
                 cand, xf, b.radius, b.alive,
                 lambda c: resting.end_slack(b.radius, b.v_rest, c, tol, dt),
@@ -249,7 +243,7 @@ def make_step(config: Config):
                                 int(Status.CUTOFF_TOO_SMALL), 0)
         finite = jnp.all(jnp.isfinite(xf)) & jnp.all(jnp.isfinite(vf))
         status |= jnp.where(finite, 0, int(Status.NONFINITE))
-        status |= jnp.where(jnp.any(outside), int(Status.OUTSIDE_BOX), 0)
+        status |= jnp.where(outside, int(Status.OUTSIDE_BOX), 0)
 
         new_state = state.replace(
             position=xf, velocity=vf, spin=jnp.where(b.alive[:, None], wf, 0.0),

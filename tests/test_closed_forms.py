@@ -438,6 +438,59 @@ def test_flight_forwards_equals_the_differentiated_flight(dim, dtype, n):
                                want_x[big | (c == 0)], rtol=rtol, atol=rtol)
 
 
+@pytest.mark.parametrize("n", [64, 1024])
+@pytest.mark.parametrize("dim", [2, 3])
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+def test_flight_start_and_end_of_the_live_bodies(dim, dtype, n):
+    """flight.started and flight.landed: a dead slot's velocity, drag rate and
+    acceleration are zero at the start and its position kept at the end (velocity
+    0); the pressing acceleration is |acc - lam v| of the live bodies; a live body
+    outside the box is reported, a dead one not. The step's program (column by column
+    from fluid.COLUMNS_FROM bodies) and the differentiated one (the primal of a jvp)
+    give the same values bit for bit."""
+    if dtype == jnp.float64 and not jax.config.jax_enable_x64:
+        pytest.skip("float64 needs jax_enable_x64")
+    from jaxcoh import flight
+
+    rng = np.random.default_rng(5)
+    alive = rng.random(n) < 0.8
+    v, acc, x0 = (rng.normal(0, 1, (n, dim)) for _ in range(3))
+    lam = 10.0 ** rng.uniform(-2, 4, n)
+    box = np.full(dim, 2.0)
+    xf = rng.uniform(0.1, 1.9, (n, dim))
+    dead = np.flatnonzero(~alive)[:2]
+    live = np.flatnonzero(alive)[:1]
+    args = [jnp.asarray(t, dtype) for t in (v, lam, acc)]
+    start = jax.jit(lambda *z: flight.started(jnp.asarray(alive), *z))
+    start_d = jax.jit(lambda *z: jax.jvp(lambda *y: flight.started(jnp.asarray(alive), *y),
+                                         z, tuple(jnp.ones_like(t) for t in z))[0])
+    got = start(*args)
+    for a, b in zip(got, start_d(*args), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    v0, lam0, acc0, press = (np.asarray(t) for t in got)
+    assert not v0[~alive].any() and not lam0[~alive].any() and not acc0[~alive].any()
+    want = np.linalg.norm(acc - lam[:, None] * v, axis=-1)
+    rtol = 1e-5 if dtype == jnp.float32 else 1e-12
+    np.testing.assert_allclose(press[alive], want[alive], rtol=rtol)
+    assert not press[~alive].any()
+
+    for out_of in (np.zeros(0, int), dead, live):  # bodies past the far wall
+        xe = xf.copy()
+        xe[out_of, 0] = 2.5
+        args = [jnp.asarray(t, dtype) for t in (x0, xe, v)]
+        end = jax.jit(lambda *z: flight.landed(jnp.asarray(alive), *z, jnp.asarray(box)))
+        end_d = jax.jit(lambda *z: jax.jvp(
+            lambda *y: flight.landed(jnp.asarray(alive), *y, jnp.asarray(box)), z,
+            tuple(jnp.ones_like(t) for t in z))[0])
+        got = end(*args)
+        for a, b in zip(got, end_d(*args), strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+        x1, v1, outside = (np.asarray(t) for t in got)
+        np.testing.assert_array_equal(x1, np.where(alive[:, None], xe, x0).astype(dtype))
+        np.testing.assert_array_equal(v1, np.where(alive[:, None], v, 0.0).astype(dtype))
+        assert bool(outside) == (len(out_of) > 0 and bool(alive[out_of].any()))
+
+
 @pytest.mark.parametrize("d, table", [(100e-6, 0.85279), (1e-3, 9.4307), (20e-3, 45.77)])
 def test_schiller_naumann_terminal_velocity(d, table):
     """The drag law balances the buoyant weight exactly at the terminal speed."""
