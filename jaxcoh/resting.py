@@ -394,9 +394,9 @@ def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
 
 def overlaps(x, radius, alive, pairs, box):
     """(number beyond tolerance is counted by the caller) relative overlaps of the
-    pairs (of r_i + r_j) and of the walls (of r)."""
+    pairs (of r_i + r_j; None when ``pairs`` is None) and of the walls (of r)."""
     rel_pair = None
-    if pairs is not None:  # None: the walls' alone
+    if pairs is not None:
         pi, pj = pairs.i, pairs.j
         ok = pairs.valid & alive[pi] & alive[pj]
         _, dist = _normals(x, pi, pj)
