@@ -16,7 +16,7 @@ import functools
 import jax
 import jax.numpy as jnp
 
-from jaxcoh import contact, fluid, tangents
+from jaxcoh import contact, fluid
 from jaxcoh.params import BOLTZMANN
 
 
@@ -63,9 +63,7 @@ def started(alive, v, lam, acc):
     slot) and |acc - lam v| (no gradient), the pressing acceleration the resting-speed
     scale reads. Forwards, column by column from :data:`jaxcoh.fluid.COLUMNS_FROM`
     bodies (the same values; :func:`jaxcoh.fluid.fly`)."""
-    if not fluid.by_columns(v):
-        return _started(alive, v, lam, acc)
-    return tangents.forward_only(_started_by_columns, _started)(alive, v, lam, acc)
+    return fluid.forwards_by_columns(_started_by_columns, _started, v)(alive, v, lam, acc)
 
 
 def _started(alive, v, lam, acc):
@@ -92,9 +90,8 @@ def landed(alive, x0, xf, vf, box):
     ``x0`` and gets v = 0) and whether a live one is outside the box. Forwards,
     column by column from :data:`jaxcoh.fluid.COLUMNS_FROM` bodies (the same
     values; :func:`jaxcoh.fluid.fly`)."""
-    if not fluid.by_columns(xf):
-        return _landed(alive, x0, xf, vf, box)
-    return tangents.forward_only(_landed_by_columns, _landed)(alive, x0, xf, vf, box)
+    return fluid.forwards_by_columns(_landed_by_columns, _landed, xf)(alive, x0, xf, vf,
+                                                                     box)
 
 
 def _landed(alive, x0, xf, vf, box):

@@ -90,9 +90,7 @@ def fly(x, v, lam, a, s):
     benchmarks/README.md). Differentiated, or fewer bodies, the broadcast form
     (:func:`jaxcoh.tangents.forward_only`): the derivative programs stay as they
     were, and a small step's compile too."""
-    if not by_columns(x):
-        return _fly_broadcast(x, v, lam, a, s)
-    return tangents.forward_only(_fly_by_component, _fly_broadcast)(x, v, lam, a, s)
+    return forwards_by_columns(_fly_by_component, _fly_broadcast, x)(x, v, lam, a, s)
 
 
 #: From this many bodies, a program that is not differentiated computes per-body
@@ -106,6 +104,14 @@ def by_columns(x) -> bool:
     """Whether a program that is not differentiated works on ``x`` (..., dim) column
     by column (:data:`COLUMNS_FROM`)."""
     return math.prod(x.shape[:-1]) >= COLUMNS_FROM
+
+
+def forwards_by_columns(columns, broadcast, x):
+    """``broadcast``, a function of per-body (n, dim) arrays like ``x``; from
+    :data:`COLUMNS_FROM` bodies, ``columns`` (its column-by-column twin: the same
+    values) in a program that is not differentiated
+    (:func:`jaxcoh.tangents.forward_only`)."""
+    return tangents.forward_only(columns, broadcast) if by_columns(x) else broadcast
 
 
 def _fly_broadcast(x, v, lam, a, s):

@@ -392,30 +392,31 @@ def friction(params, x, v, w, radius, mass, alive, j_wall, pair_sets):
     return v + dv, w + dw, jnp.sum(wall_j, axis=0)
 
 
-def overlaps(x, radius, alive, pairs, box):
-    """(number beyond tolerance is counted by the caller) relative overlaps of the
-    pairs (of r_i + r_j; None when ``pairs`` is None) and of the walls (of r)."""
-    rel_pair = None
-    if pairs is not None:
-        pi, pj = pairs.i, pairs.j
-        ok = pairs.valid & alive[pi] & alive[pj]
-        _, dist = _normals(x, pi, pj)
-        reach = radius[pi] + radius[pj]
-        rel_pair = jnp.where(ok, reach - dist, 0.0) / reach
+def _pair_overlaps(x, radius, alive, pairs):
+    """Relative overlaps of the pairs (of r_i + r_j; the caller counts those beyond
+    its tolerance)."""
+    pi, pj = pairs.i, pairs.j
+    ok = pairs.valid & alive[pi] & alive[pj]
+    _, dist = _normals(x, pi, pj)
+    reach = radius[pi] + radius[pj]
+    return jnp.where(ok, reach - dist, 0.0) / reach
+
+
+def _wall_overlaps(x, radius, alive, box):
+    """Relative overlaps of every body with every wall (of r), (n, dim)."""
     r = radius[:, None]
     wall = jnp.maximum(jnp.maximum(r - x, x + r - box), 0.0)
-    rel_wall = jnp.where(alive[:, None], wall, 0.0) / r
-    return rel_pair, rel_wall
+    return jnp.where(alive[:, None], wall, 0.0) / r
 
 
 def _wall_stats(rel_wall, tol):
     """(number of wall overlaps beyond ``tol``, the largest one, >= 0) of
-    :func:`overlaps`' relative wall overlaps."""
+    :func:`_wall_overlaps`."""
     return jnp.sum(rel_wall > tol, dtype=jnp.int32), jnp.max(rel_wall, initial=0.0)
 
 
 def _wall_stats_of(x, radius, alive, box, tol):
-    return _wall_stats(overlaps(x, radius, alive, None, box)[1], tol)
+    return _wall_stats(_wall_overlaps(x, radius, alive, box), tol)
 
 
 def _wall_stats_by_component(x, radius, alive, box, tol):
@@ -436,12 +437,13 @@ def project(x, radius, mass, alive, pairs, tol, box, sweeps: int):
     immovable). Returns (x, number of overlaps beyond tol before the projection, the
     largest relative overlap).
     """
-    rel_pair, _ = overlaps(x, radius, alive, pairs, box)
+    rel_pair = _pair_overlaps(x, radius, alive, pairs)
     # The walls' part from each component's column forwards, from
     # fluid.COLUMNS_FROM bodies (the same values).
     columns = fluid.by_columns(x)
-    n_wall, max_wall = (tangents.forward_only(_wall_stats_by_component, _wall_stats_of)
-                        if columns else _wall_stats_of)(x, radius, alive, box, tol)
+    n_wall, max_wall = fluid.forwards_by_columns(_wall_stats_by_component,
+                                                 _wall_stats_of, x)(x, radius, alive,
+                                                                    box, tol)
     n_over = jnp.sum(rel_pair > tol, dtype=jnp.int32) + n_wall
     max_over = jnp.maximum(jnp.max(rel_pair, initial=0.0), max_wall)
 
